@@ -241,6 +241,27 @@ def test_resample_cubic_vectorised_with_different_nan_patterns():
         pp.resample_cubic(t[::-1], x, tn)
 
 
+def test_columns_by_mask_groups_identical_columns_only():
+    # 13 samples (not a whole number of bytes): columns differing only in the last sample are distinct
+    valid = np.ones((13, 5), bool)
+    valid[12, 1] = False
+    valid[3, [2, 4]] = False
+    groups = {tuple(cols.tolist()): mask for mask, cols in pp._columns_by_mask(valid)}
+    assert sorted(groups) == [(0, 3), (1,), (2, 4)]
+    for cols, mask in groups.items():
+        assert (valid[:, list(cols)] == mask[:, None]).all()
+    assert list(pp._columns_by_mask(np.ones((4, 0), bool))) == []
+
+
+def test_resample_cubic_keeps_valid_sample_times_at_the_edge_of_a_long_gap():
+    t = np.arange(0, 2, 0.1)
+    x = np.sin(t)
+    x[5:15] = np.nan                              # 1.1 s gap, longer than max_gap_s
+    y = pp.resample_cubic(t, x, t, max_gap_s=0.2)
+    np.testing.assert_allclose(y[[4, 15]], x[[4, 15]], atol=1e-12)   # knots on both edges kept
+    assert np.isnan(y[5:15]).all()
+
+
 def test_feature_scale():
     x = np.array([[1.0, 5.0, np.nan], [3.0, 5.0, 2.0], [2.0, 5.0, np.nan], [np.nan, 5.0, 4.0]])
     y = pp.feature_scale(x)

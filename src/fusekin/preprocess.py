@@ -86,6 +86,22 @@ def fill_linear(X: np.ndarray) -> np.ndarray:
     return out
 
 
+def _columns_by_mask(valid: np.ndarray):
+    """Group the columns of a boolean (N, C) array by identical columns: yields (mask (N,), columns).
+
+    The columns are packed into bytes and compared as opaque byte strings: ``np.unique(valid.T, axis=0)``
+    gives the same groups but was the alignment's hot spot (a structured-dtype sort per call).
+    """
+    if valid.shape[1] == 0:
+        return
+    packed = np.ascontiguousarray(np.packbits(valid, axis=0).T)             # (C, ceil(N / 8))
+    keys = packed.view(np.dtype((np.void, packed.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    inverse = np.ravel(inverse)
+    for g, c0 in enumerate(first):
+        yield valid[:, c0], np.flatnonzero(inverse == g)
+
+
 def _spline_by_mask(t, X, valid, t_eval, max_span=np.inf):
     """Cubic splines through the valid samples of each column of X (N, C), evaluated at t_eval (K,).
 
@@ -94,10 +110,7 @@ def _spline_by_mask(t, X, valid, t_eval, max_span=np.inf):
     ``max_span`` (no bridging of long gaps, no extrapolation).
     """
     out = np.full((t_eval.size, X.shape[1]), np.nan)
-    masks, inverse = np.unique(valid.T, axis=0, return_inverse=True)
-    inverse = np.ravel(inverse)
-    for g, mask in enumerate(masks):
-        cols = np.nonzero(inverse == g)[0]
+    for mask, cols in _columns_by_mask(valid):
         tv = t[mask]
         if tv.size < 2:
             continue
@@ -106,7 +119,7 @@ def _spline_by_mask(t, X, valid, t_eval, max_span=np.inf):
         inside = (t_eval >= tv[0]) & (t_eval <= tv[-1])
         jj = np.clip(j, 1, tv.size - 1)
         span = tv[jj] - tv[jj - 1]
-        on_knot = np.isin(t_eval, tv)
+        on_knot = tv[np.maximum(j - 1, 0)] == t_eval        # t_eval is a valid sample time
         ok = inside & ((span <= max_span * (1 + 1e-9)) | on_knot)
         y[~ok] = np.nan
         out[:, cols] = y
