@@ -589,3 +589,21 @@ def test_project_marker_frames_reproduce_the_true_frames_without_palpation_error
     rel0 = np.einsum("nsji,nsjk->nsik", load_trial_truth(s0.root, "static")["segments"].astype(float), R0)
     err0 = np.degrees(np.arccos(np.clip((np.trace(rel0, axis1=2, axis2=3) - 1) / 2, -1, 1)))
     assert 1.0 < np.nanmax(np.nanmedian(err0, axis=0)) < 15.0
+
+
+def test_sensor_specific_scenario_removes_exactly_the_errors_the_sensors_share():
+    # the diagnostic scenario of the fusion accuracy bench: default study, common errors off
+    base, diag = load_scenario("default"), load_scenario("sensor_specific")
+    kb, kd = base["_models"]["kinect"], diag["_models"]["kinect"]
+    assert all(np.allclose(v, 0.0) for v in kd["joint_offset"].values())
+    assert set(kd["joint_offset"]) == set(kb["joint_offset"])            # every joint listed, none left over
+    assert all(v == 0.0 for v in kd["bias"]["subject_sd_m"].values()) and kd["bias"]["hip_extra_sd_m"] == 0.0
+    assert all(v == 0.0 for v in kd["pose_bias"]["flexion_m_per_rad"].values())
+    # what differs between the sensors is kept as in default
+    for key in ("sensor_sd_m",):
+        assert kd["bias"][key] == kb["bias"][key] and any(v > 0 for v in kd["bias"][key].values())
+    assert kd["pose_bias"]["foreshortening_m"] == kb["pose_bias"]["foreshortening_m"] > 0
+    for table in ("jitter", "occlusion", "glitch", "inferred", "clock", "timing"):
+        assert kd[table] == kb[table]
+    for table in ("cohort", "protocol", "sensors", "lab", "reference"):
+        assert diag[table] == base[table]
