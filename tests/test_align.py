@@ -9,10 +9,8 @@ from fusekin import FormatError
 from fusekin.align import (
     AlignmentError,
     ClockModel,
-    cap_shares,
     estimate_clock,
     estimate_lag,
-    estimate_lag_points,
     kabsch,
     robust_register,
 )
@@ -56,43 +54,6 @@ def test_estimate_lag_nan_tolerant():
     a[300:330] = np.nan
     e = estimate_lag(ta, a, tb, b)
     assert abs(e.lag_s - 2.5) < 0.2 / e.fs
-
-
-@settings(max_examples=60)
-@given(st.lists(st.floats(0.0, 100.0), min_size=1, max_size=30), st.floats(0.05, 1.0))
-def test_cap_shares_bounds_every_share_and_keeps_the_small_weights(w, share):
-    w = np.array(w)
-    c = cap_shares(w, share)
-    if w.sum() == 0:
-        np.testing.assert_array_equal(c, w)
-        return
-    assert (c <= w + 1e-12).all() or share * w.size <= 1          # only lowered (unless all equalised)
-    if share * w.size > 1:
-        assert c.max() <= share * c.sum() * (1 + 1e-9)
-        cap = c.max()
-        below = w < cap - 1e-9
-        np.testing.assert_array_equal(c[below], w[below])          # weights under the cap untouched
-    i, j = np.meshgrid(np.arange(w.size), np.arange(w.size))
-    assert (c[i] >= c[j])[w[i] >= w[j]].all()                      # the order of the weights is kept
-
-
-def test_estimate_lag_points_one_fast_wrong_joint_does_not_decide():
-    # five joints with the true 0.3 s lag, and one (a swapped wrist) moving four times as much with a
-    # wrong 0.5 s lag: uncapped it holds most of the weight and the median lands on it
-    tb = np.arange(0, 30, 0.01)
-    ta = np.arange(0, 28, 1 / 30)
-    b = np.zeros((tb.size, 6, 3))
-    a = np.zeros((ta.size, 6, 3))
-    for p in range(6):
-        f = body_motion(-10, 50, seed=10 + p, sd_m=0.6 if p == 0 else 0.1)
-        lag = 0.5 if p == 0 else 0.3
-        b[:, p, 2] = f(tb)
-        a[:, p, 2] = f(ta + lag)
-    uncapped = estimate_lag_points(ta, a, tb, b, max_share=1.0)
-    capped = estimate_lag_points(ta, a, tb, b)
-    assert abs(uncapped.lag_s - 0.5) < 0.01                      # the failure the cap prevents
-    assert abs(capped.lag_s - 0.3) < 0.01
-    assert capped.n_overlap == 6
 
 
 def test_lag_outside_search_range_is_flagged():

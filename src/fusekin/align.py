@@ -224,43 +224,9 @@ def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | Non
                        float(fs), bool(at_edge))
 
 
-def cap_shares(w, max_share: float) -> np.ndarray:
-    """Weights capped so that none exceeds ``max_share`` of their sum, the others unchanged.
-
-    Water-filling: the k largest weights are set to a common cap c with
-    ``c = max_share * (k c + rest)``, k the smallest count for which the (k+1)-th weight lies below c.
-    With fewer than ``1 / max_share`` weights the cap cannot hold, and all weights become equal.
-
-    Parameters
-    ----------
-    w : array_like, shape (P,)
-        Non-negative weights.
-    max_share : float
-        In (0, 1].
-
-    Returns
-    -------
-    ndarray, shape (P,)
-    """
-    w = np.asarray(w, dtype=float)
-    if w.size == 0 or max_share >= 1.0 or w.sum() <= 0:
-        return w.copy()
-    if max_share * w.size <= 1.0:
-        return np.full_like(w, w.max())
-    if w.max() <= max_share * w.sum():
-        return w.copy()
-    desc = np.sort(w)[::-1]
-    rest = np.concatenate([np.cumsum(desc[::-1])[::-1][1:], [0.0]])     # sum of the weights after the k-th
-    for k in range(1, w.size):
-        c = max_share * rest[k - 1] / (1.0 - max_share * k)
-        if desc[k] <= c:        # the (k+1)-th weight is under the cap: k capped are enough
-            break                # (always reached: max_share * P > 1)
-    return np.minimum(w, c)
-
-
 def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | None = None,
                         center_s: float | None = None, min_overlap_s: float | None = None,
-                        min_valid: float = 0.9, agree_s: float = 0.02, max_share: float = 0.25) -> LagEstimate:
+                        min_valid: float = 0.9, agree_s: float = 0.02) -> LagEstimate:
     """Clock offset from many tracked points (e.g. a skeleton's joints): one lag per point, combined by
     a weighted median.
 
@@ -286,10 +252,6 @@ def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: floa
         Fraction of frames in which a point must be seen by both systems.
     agree_s : float
         Points whose lag lies within this of the median count as agreeing (for the confidence).
-    max_share : float
-        No point carries more than this fraction of the total weight (:func:`cap_shares`): the fastest
-        joint alone must not decide, or one swapped or occlusion-pulled wrist moves the clock (seen on
-        the simulator: a wrist with 60 % of the weight shifted a lag by 0.1 s).
 
     Returns
     -------
@@ -328,7 +290,6 @@ def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: floa
     if not lags or sum(w) <= 0:
         raise AlignmentError("no point is tracked well enough by both systems to estimate a lag")
     lags, w, conf, peak = map(np.asarray, (lags, w, conf, peak))
-    w = cap_shares(w, max_share)
     order = np.argsort(lags)
     cw = np.cumsum(w[order])
     lag = float(lags[order][np.searchsorted(cw, 0.5 * cw[-1])])
