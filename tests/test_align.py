@@ -11,6 +11,7 @@ from fusekin.align import (
     ClockModel,
     estimate_clock,
     estimate_lag,
+    estimate_lag_points,
     kabsch,
     robust_register,
 )
@@ -54,6 +55,27 @@ def test_estimate_lag_nan_tolerant():
     a[300:330] = np.nan
     e = estimate_lag(ta, a, tb, b)
     assert abs(e.lag_s - 2.5) < 0.2 / e.fs
+
+
+def test_estimate_lag_points_weighted_median_resists_a_wrong_joint():
+    # six joints with the true 0.3 s lag and one (a distorted, swapped joint) with a wrong 0.5 s lag
+    tb = np.arange(0, 30, 0.01)
+    ta = np.arange(0, 28, 1 / 30)
+    b = np.full((tb.size, 8, 3), np.nan)
+    a = np.full((ta.size, 8, 3), np.nan)
+    for p in range(7):
+        f = body_motion(-10, 50, seed=10 + p, sd_m=0.1)
+        b[:, p] = 0.0
+        a[:, p] = 0.0
+        b[:, p, 2] = f(tb)
+        a[:, p, 2] = f(ta + (0.5 if p == 0 else 0.3))
+    a[:, 7] = 0.0                                # point 7: never seen by the reference -> not used
+    e = estimate_lag_points(ta, a, tb, b)
+    assert abs(e.lag_s - 0.3) < 0.01
+    assert e.n_overlap == 7
+    assert 0.6 < e.confidence <= 1.0              # six of seven agree
+    with pytest.raises(AlignmentError, match="no point"):
+        estimate_lag_points(ta, a[:, 7:], tb, b[:, 7:])
 
 
 def test_lag_outside_search_range_is_flagged():
