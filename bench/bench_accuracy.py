@@ -18,6 +18,10 @@ alignment (poses, clocks and joint-offset calibration) and differ only in how th
   because most (trial, joint) pairs have no occluded sample at all.
 * ``coverage_2sd`` (ukf only): the fraction of per-coordinate truth errors within 2 ``_sd``
   (a Gaussian would give 95.4 %).
+* ``oracle`` (positions only): the truth-informed reference of :func:`oracle_combined` - each sensor's
+  frames with every occluded, Inferred, NotTracked, swapped or outlier sample removed by its true class,
+  filtered as ``select`` filters, averaged. No method can run it; it separates the error the
+  combination leaves from the error common to the sensors' clean frames.
 * joint angles, by :func:`fusekin.validate.trial_scores` (the study's protocol: movement window on the
   marker-based primary angle, time-normalised, r and RMSE per trial): the knee-flexion trials' knee
   ``xi`` RMSE (degrees) against the marker-based angle, and per movement the primary-axis Pearson r,
@@ -40,13 +44,15 @@ import json
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from fusekin.io.session import read_session
 from fusekin.models import kinect_model, load_model
-from fusekin.pipeline import TECHNIQUES, SessionRun, primary_of
+from fusekin.pipeline import TECHNIQUES, Combined, SessionRun, _lab_on_grid, output_grid, primary_of, trial_times
+from fusekin.preprocess import fill_linear
 from fusekin.simulate.truth import load_trial_truth
 from fusekin.validate import trial_scores
 
@@ -99,13 +105,46 @@ def position_scores(comb, truth: dict, sensors) -> dict:
     return out
 
 
+def oracle_combined(run: SessionRun, trial, truth: dict):
+    """The ``oracle`` reference: what a combination that KNEW every frame's error class would give.
+
+    Each sensor's joints through the same alignment and calibration as every method, with every
+    sample whose true class is not 0 (occluded, Inferred, NotTracked, swapped, outlier) removed, then
+    as ``select`` does per sensor (cubic resampling onto the output grid, the study's wavelet filter),
+    averaged over the sensors that have the sample, remaining gaps bridged linearly. It reads the
+    truth, so no real method can run it; it shows how much of the remaining error is left by the
+    combination and how much is common to the sensors' clean frames.
+    """
+    session = run.session
+    recs = run.recs(trial)
+    t = trial_times(session, run.alignment, trial, recs)
+    t_out = output_grid(t[0], t[-1])
+    per = []
+    for k in session.kinects:
+        if (trial.id, k) not in run.alignment.clocks or k not in recs:
+            continue
+        rec = run.alignment.corrected(k, recs[k])
+        cls = truth[f"{k}_class"]
+        if cls.shape[0] != rec.state.shape[0]:
+            raise ValueError(f"{trial.id} {k}: {cls.shape[0]} truth rows for {rec.state.shape[0]} frames")
+        clean = replace(rec, state=np.where(cls == 0, rec.state, 0).astype(rec.state.dtype))
+        per.append(_lab_on_grid(clean, run.alignment.poses[k], run.alignment.clocks[(trial.id, k)], t_out,
+                                "wavelet"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(per, axis=0)                              # (K, 25, 3)
+    flat = mean.reshape(len(t_out), -1)
+    joints = np.where(np.isfinite(flat).any(axis=0), fill_linear(flat), np.nan).reshape(mean.shape)
+    return Combined(t_out, joints, None, {"sensors": list(session.kinects)})
+
+
 def evaluate_session(path: Path, n_trials: int | None, methods=None, calibrate: bool = True, log=print) -> dict:
     """Position and angle scores of every method over one session's movement trials."""
     session = read_session(path)
     t0 = time.perf_counter()
     run = SessionRun(session, calibrate=calibrate)
     log(f"{session.subject}: aligned in {time.perf_counter() - t0:.1f} s")
-    methods = methods or ["ukf", "select"] + [f"single:{k}" for k in session.kinects]
+    methods = methods or ["ukf", "select", "oracle"] + [f"single:{k}" for k in session.kinects]
     trials = sorted(session.trials, key=lambda tr: (tr.repetition or 0, session.trials.index(tr)))
     trials = trials[:n_trials] if n_trials else trials
     out = {"subject": session.subject, "trials": [], "alignment": run.alignment.report()}
@@ -114,6 +153,10 @@ def evaluate_session(path: Path, n_trials: int | None, methods=None, calibrate: 
         rate = run.recs(tr)[session.reference].rate_hz
         rec = {"trial": tr.id, "movement": tr.movement, "methods": {}}
         for m in methods:
+            if m == "oracle":
+                pos = position_scores(oracle_combined(run, tr, truth), truth, session.kinects)
+                rec["methods"][m] = {"pos": pos, "primary_r": {}, "knee_xi_rmse": None}
+                continue
             ta = run.angles(tr, m)
             pos = position_scores(ta.combined, truth, session.kinects)
             records, _ = trial_scores(ta, session.subject, tr, rate)
@@ -278,7 +321,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=None,
                     help="movement trials per session (first repetitions of every movement first); default all")
     ap.add_argument("--methods", nargs="*", default=None,
-                    help="default: ukf select single:<each Kinect> (the bars need ukf, select and the singles)")
+                    help="default: ukf select oracle single:<each Kinect> (the bars need ukf, select and the "
+                         "singles; oracle is the truth-informed reference of oracle_combined)")
     ap.add_argument("--no-calibrate", action="store_true",
                     help="skip the joint-offset calibration (SessionRun(calibrate=False)), for a before/after")
     ap.add_argument("--out", type=Path, default=None, help="write the per-trial scores and the summary as JSON")
