@@ -111,3 +111,31 @@ def test_without_a_reference_the_calibration_is_skipped(cohort, tmp_path):
     assert run.alignment.corrected("kinect_right", rec) is rec
     comb = run.combined(trial, "ukf")
     assert np.all(comb.info["systematic_sd_m"] == 0)
+
+
+@pytest.fixture(scope="module")
+def sensor_specific_runs(tmp_path_factory):
+    """The quick cohort with the errors common to both sensors switched off
+    (``scenarios/sensor_specific.toml``'s overrides on top of ``quick``)."""
+    from fusekin.simulate.scenario import scenario_path
+    d = tmp_path_factory.mktemp("quick_ss")
+    text = scenario_path("sensor_specific").read_text()
+    assert 'extends = "default"' in text
+    scen = d / "quick_sensor_specific.toml"
+    scen.write_text(text.replace('extends = "default"', 'extends = "quick"').replace(
+        'name = "sensor_specific"', 'name = "quick_sensor_specific"'))
+    roots = simulate_cohort(str(scen), d / "sessions")
+    return [(root, SessionRun(read_session(root))) for root in roots]
+
+
+def test_without_shared_errors_the_fusion_meets_the_issue_bars(sensor_specific_runs):
+    # what the combination itself achieves (README "Fusion against the simulator's truth"): on the
+    # default scenario the errors the sensors share hold the ratios above the bars. Measured here:
+    # ukf / select 0.70, ukf / better single 0.68 (two quick subjects, two trials each)
+    u, s, b = [], [], []
+    for root, run in sensor_specific_runs:
+        u.append(scores(root, run, "ukf")[0].mean())
+        s.append(scores(root, run, "select")[0].mean())
+        b.append(min(scores(root, run, f"single:{k}")[0].mean() for k in run.session.kinects))
+    assert np.mean(u) <= 0.80 * np.mean(s), (u, s)
+    assert np.mean(u) <= 0.70 * np.mean(b), (u, b)
