@@ -64,17 +64,31 @@ def occluded_joints(eyes, positions, capsule_bones, radii, exclude, margin) -> n
     eyes = np.asarray(eyes, dtype=float).reshape(-1, 3)
     pos = np.asarray(positions, dtype=float)
     capsule_bones = np.asarray(capsule_bones)
+    radii = np.asarray(radii, dtype=float)
+    r2 = radii * radii
     qa = pos[capsule_bones[:, 0]]                            # (C, 3)
     d2 = pos[capsule_bones[:, 1]] - qa                       # capsule axes (C, 3)
+    e = np.maximum((d2 * d2).sum(axis=1), _EPS)              # (C,); a zero-length axis has b = f = 0
+    # A joint inside a capsule lies within that body part (a hip inside the pelvis, the neck inside
+    # the trunk): that capsule cannot hide it, as in the simulator's occlusion model. Without this the
+    # trunk joints were flagged occluded almost always (precision 0.13 against the simulator's truth).
+    # Same expansion as below: |w - u d2|^2 = |w|^2 - 2 u (w.d2) + u^2 |d2|^2, w = p - qa.
+    pq = pos @ qa.T                                          # (J, C)
+    pp = (pos * pos).sum(axis=1)[:, None]
+    qq = (qa * qa).sum(axis=1)
+    wd = pos @ d2.T - (qa * d2).sum(axis=1)                  # (J, C) w.d2
+    u = np.minimum(np.maximum(wd / e, 0.0), 1.0)
+    inside = (pp - 2.0 * pq + qq) - u * (2.0 * wd - u * e) < r2
+    skip = np.asarray(exclude, dtype=bool) | inside           # (J, C)
+
     ray = pos[None, :, :] - eyes[:, None, :]                 # (S, J, 3)
-    length = np.sqrt(np.einsum("sjk,sjk->sj", ray, ray))
+    length = np.sqrt((ray * ray).sum(axis=-1))
     kept = np.maximum(length - margin, 0.0)                  # length of the shortened sight segment
     d1 = ray * (kept / np.maximum(length, _EPS))[..., None]
     r = eyes[:, None, :] - qa[None, :, :]                    # (S, C, 3)
     a = np.maximum(kept * kept, _EPS)[:, :, None]            # |d1|^2, (S, J, 1)
-    e = np.maximum(np.einsum("ck,ck->c", d2, d2), _EPS)      # (C,); a zero-length axis has b = f = 0
-    f = np.einsum("sck,ck->sc", r, d2)[:, None, :]           # (S, 1, C)
-    rr = np.einsum("sck,sck->sc", r, r)[:, None, :]
+    f = (r * d2).sum(axis=-1)[:, None, :]                    # (S, 1, C)
+    rr = (r * r).sum(axis=-1)[:, None, :]                    # (S, 1, C)
     c = d1 @ r.transpose(0, 2, 1)                            # (S, J, C)
     b = d1 @ d2.T                                            # (S, J, C)
     # Parallel segments (denom ~ 0): any s in [0, 1] is a valid start (Ericson 2005, 5.1.9), so the
@@ -86,12 +100,4 @@ def occluded_joints(eyes, positions, capsule_bones, radii, exclude, margin) -> n
     s = np.where(t_cl != t, np.minimum(np.maximum((t_cl * b - c) / a, 0.0), 1.0), s)
     # |r + s d1 - t d2|^2 expanded in the dot products already at hand.
     dist2 = rr + s * (s * a + 2.0 * (c - t_cl * b)) + t_cl * (t_cl * e - 2.0 * f)
-    radii = np.asarray(radii, dtype=float)
-    # A joint inside a capsule lies within that body part (a hip inside the pelvis, the neck inside
-    # the trunk): that capsule cannot hide it, as in the simulator's occlusion model. Without this the
-    # trunk joints were flagged occluded almost always (precision 0.13 against the simulator's truth).
-    w = pos[:, None, :] - qa[None, :, :]                     # (J, C, 3)
-    u = np.clip(np.einsum("jck,ck->jc", w, d2) / e, 0.0, 1.0)
-    inside = np.einsum("jck,jck->jc", w - u[..., None] * d2, w - u[..., None] * d2) < radii * radii
-    hit = (dist2 < radii * radii) & ~(np.asarray(exclude, dtype=bool) | inside)[None]
-    return hit.any(axis=-1)
+    return ((dist2 < r2) & ~skip).any(axis=-1)
