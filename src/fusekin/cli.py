@@ -33,10 +33,10 @@ def _trials(session, which: str | None):
         raise FormatError(session.root / "session.toml", exc.args[0]) from None
 
 
-def _out_for(out: str, trial_id: str, many: bool, suffix: str):
+def _out_for(out: str, trial_id: str, many: bool, suffix: str, ext: str = ".csv"):
     from pathlib import Path
 
-    return Path(out) / f"{trial_id}_{suffix}.csv" if many else Path(out)
+    return Path(out) / f"{trial_id}_{suffix}{ext}" if many else Path(out)
 
 
 def _cmd_simulate(args) -> int:
@@ -50,7 +50,7 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _each_trial(args, suffix: str, compute, write) -> int:
+def _each_trial(args, suffix: str, compute, write, ext: str = ".csv") -> int:
     """Run ``compute(run, trial)`` then ``write(run, trial, result, path)`` for every requested trial of
     the session; a trial that fails is reported on one line and the others go on (exit 2 if any failed)."""
     from fusekin.io.session import read_session
@@ -63,11 +63,10 @@ def _each_trial(args, suffix: str, compute, write) -> int:
     for tr in trials:
         try:
             result = compute(run, tr)
+            write(run, tr, result, _out_for(args.out, tr.id, len(trials) > 1 or args.trial == "all", suffix, ext))
         except (FormatError, AlignmentError) as exc:
             print(f"fusekin: error: trial {tr.id}: {exc}", file=sys.stderr)
             failed += 1
-            continue
-        write(run, tr, result, _out_for(args.out, tr.id, len(trials) > 1 or args.trial == "all", suffix))
     return EXIT_BAD_INPUT if failed else 0
 
 
@@ -143,6 +142,34 @@ def _cmd_validate(args) -> int:
     return 0
 
 
+def _cmd_export_mcap(args) -> int:
+    from fusekin.realtime import export_trial_mcap
+
+    def write(run, tr, _, path):
+        print(export_trial_mcap(run, tr, path, corrected=not args.raw))
+
+    return _each_trial(args, "skeleton", lambda run, tr: None, write, ext=".mcap")
+
+
+def _cmd_replay(args) -> int:
+    from fusekin.io.outputs import write_fused_csv
+    from fusekin.realtime import replay_mcap
+
+    if args.speed is not None and not args.speed > 0:
+        raise FormatError(None, f"--speed must be positive, got {args.speed}")
+    res = replay_mcap(args.mcap, speed=args.speed, rate_hz=args.rate)
+    write_fused_csv(args.out, res.t, res.joints, res.sd, comments=[
+        f"fusekin replay: {args.mcap}, online filter (no smoother), {args.rate:g} Hz",
+        f"sensors: {', '.join(res.fuser.sensors)}; clock: the stream's"])
+    s = res.latency_summary()
+    print(f"{args.out}: {s['outputs']} outputs from {s['frames']} frames; per frame median {s['median_us']:.0f} us, "
+          f"p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us; {s['realtime_factor']:.0f}x faster than real "
+          f"time; {int(res.fuser.gated.sum())} measurements gated"
+          + (f"; fell behind the {args.speed:g}x schedule by up to {1000 * s['behind_s']:.1f} ms"
+             if args.speed is not None else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fusekin",
@@ -215,6 +242,31 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("session", help="session folder (with session.toml)")
     sp.add_argument("--json", action="store_true", help="print the report as JSON")
     sp.set_defaults(func=_cmd_align)
+
+    sp = sub.add_parser(
+        "export-mcap", help="a session trial as the MCAP skeleton stream a live recording gives",
+        description="Write a trial's Kinect frames as one MCAP file (one JSON channel per sensor, log times "
+                    "on the trial's reference clock through the session's clock alignment, the sensors' "
+                    "poses and bone lengths in a calibration record), for `fusekin replay`.")
+    sp.add_argument("session", help="session folder (with session.toml)")
+    sp.add_argument("--trial", required=True, help="trial id, or 'all' (then --out is a folder)")
+    sp.add_argument("--out", required=True, help="output .mcap file (a folder with --trial all)")
+    sp.add_argument("--raw", action="store_true",
+                    help="the joints as reported (default: with the session's joint-offset calibration "
+                         "removed, as the offline pipeline fuses them)")
+    sp.set_defaults(func=_cmd_export_mcap)
+
+    sp = sub.add_parser(
+        "replay", help="real-time mode: the online filter on a replayed MCAP skeleton stream",
+        description="Feed an MCAP skeleton stream (from `fusekin export-mcap`) frame by frame, in arrival "
+                    "order, through the online fusion filter (no smoother), and write its output ticks as "
+                    "fused.csv; prints the per-frame latency. --speed paces the replay (1 = real time).")
+    sp.add_argument("mcap", help="an MCAP skeleton stream")
+    sp.add_argument("--out", required=True, help="output fused.csv")
+    sp.add_argument("--speed", type=float, default=None,
+                    help="replay pace relative to real time (default: as fast as possible)")
+    sp.add_argument("--rate", type=float, default=30.0, help="output rate, Hz (default 30)")
+    sp.set_defaults(func=_cmd_replay)
 
     sp = sub.add_parser(
         "validate", help="the study's Table 1 (Pearson r, RMSE) per movement, and curve figures",

@@ -1,0 +1,71 @@
+"""Real-time mode: per-frame latency of the online fuser on a replayed MCAP stream, against the offline
+filter on the same frames measured in the same run.
+
+    OPENBLAS_NUM_THREADS=1 python bench/bench_realtime.py [--seconds 60]
+
+Two 30 Hz Kinect streams of 25 joints (the synthetic skeleton of tests/test_ukf.py) written as an MCAP
+skeleton stream (fusekin.io.mcap), replayed as fast as possible through fusekin.realtime (the full
+model: bone constraints at every output, visibility every 0.1 s; output 30 Hz). Prints the per-frame
+latency (median, 99th percentile, max), the real-time factor (stream seconds per second of filter work),
+the time to decode the file alone, and the offline filter (``fuse_streams(smooth=False)``) per frame on
+the same frames, with the ratio of the two. Timings are only comparable within one run on one machine.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+import numpy as np  # noqa: E402
+from test_ukf import bone_lengths, make_streams  # noqa: E402
+
+from fusekin.fusion.engine import fuse_streams  # noqa: E402
+from fusekin.io.mcap import SensorStream, iter_skeleton_messages, open_skeleton_mcap, write_skeleton_mcap  # noqa: E402
+from fusekin.realtime import replay_mcap  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="stream duration (default 60 s)")
+    args = ap.parse_args(argv)
+    blas = os.environ.get("OPENBLAS_NUM_THREADS")
+    print(f"OPENBLAS_NUM_THREADS={blas!r}")
+    streams = make_streams(duration=args.seconds, sd=0.01, seed=3)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "stream.mcap"
+        write_skeleton_mcap(path, [SensorStream(n, t, t, z, s) for n, t, z, s, _, _ in streams],
+                            {n: (R, c) for n, _, _, _, R, c in streams}, bone_lengths(), source="bench")
+        size = path.stat().st_size
+        header = open_skeleton_mcap(path)
+        t0 = time.perf_counter()
+        msgs = list(iter_skeleton_messages(path, header))
+        decode = time.perf_counter() - t0
+        res = replay_mcap(path)
+        s = res.latency_summary()
+        back = [(k, np.array([m.t for m in msgs if m.sensor == k]), np.array([m.joints for m in msgs if m.sensor == k]),
+                 np.array([m.state for m in msgs if m.sensor == k]), *header.poses[k]) for k in header.sensors]
+        runs = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            off = fuse_streams(back, res.t, header.bone_lengths, smooth=False)
+            runs.append(time.perf_counter() - t0)
+        offline = float(np.median(runs))
+    same = bool(np.array_equal(off.joints, res.joints))
+    n = s["frames"]
+    print(f"stream: {args.seconds:g} s, {n} frames, {s['outputs']} outputs, {size / 1e6:.1f} MB MCAP "
+          f"({size / n:.0f} bytes per frame)")
+    print(f"online fuser per frame: median {s['median_us']:.0f} us, p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us "
+          f"(a frame arrives every {1e6 / 30:.0f} us per sensor)")
+    print(f"real-time factor (stream time / filter time): {s['realtime_factor']:.0f}x")
+    print(f"MCAP decoding alone: {decode / n * 1e6:.0f} us per frame")
+    print(f"offline filter on the same frames: {offline / n * 1e6:.0f} us per frame; "
+          f"online / offline = {res.latency_s.sum() / offline:.2f}; outputs identical: {same}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,340 @@
+"""Kinect skeleton streams in MCAP files: what the real-time mode replays (:mod:`fusekin.realtime`).
+
+MCAP (https://mcap.dev) is a container of timestamped messages on named channels; the ``mcap`` library
+writes and reads it. fusekin's layout (an extension of FORMATS.md, documented in the README):
+
+* one channel per Kinect, topic ``/kinect/<sensor>/skeleton``, message encoding ``json``, schema
+  ``fusekin.KinectSkeleton`` (JSON Schema, :data:`SKELETON_SCHEMA`): per frame the sensor's own stamp
+  ``device_time_s`` (FORMATS sec. 2a ``time_s``), the 25 camera-space ``joints`` (metres, FORMATS sec. 1;
+  ``null`` for a missing coordinate) and the 25 ``state`` values (TrackingState);
+* the message ``log_time`` is the frame's time on the stream's common clock (for a session export: the
+  trial's reference clock, through the session's clock alignment), in nanoseconds after
+  ``time_origin_s``; ``publish_time`` is the same; ``sequence`` counts the channel's frames;
+* one metadata record ``fusekin.calibration`` with the keys ``version`` (``"1"``) and ``json``: the
+  sensors' poses (``p_lab = R @ p_cam + t``), the static-trial bone lengths (or null), the space the
+  poses lead to (``"lab"`` or a sensor's camera space), ``time_origin_s`` and the source.
+
+JSON keeps the files readable by any MCAP tool (Foxglove shows them as they are); a frame is about
+1.3 kB before the chunk compression (zstd).
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from fusekin.errors import FormatError
+from fusekin.io.common import atomic_output
+
+SCHEMA_NAME = "fusekin.KinectSkeleton"
+CALIBRATION_RECORD = "fusekin.calibration"
+TOPIC_PREFIX = "/kinect/"
+TOPIC_SUFFIX = "/skeleton"
+N_JOINTS = 25
+
+#: JSON Schema of one skeleton message.
+SKELETON_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": SCHEMA_NAME,
+    "description": "One Kinect v2 body frame (fusekin; FORMATS.md sec. 1-2: camera space, metres, "
+                   "JointType order, TrackingState 0 NotTracked / 1 Inferred / 2 Tracked)",
+    "type": "object",
+    "properties": {
+        "device_time_s": {"type": "number", "description": "stamp on the sensor's own clock, s"},
+        "joints": {"type": "array", "minItems": N_JOINTS, "maxItems": N_JOINTS,
+                   "items": {"type": "array", "minItems": 3, "maxItems": 3,
+                             "items": {"type": ["number", "null"]}},
+                   "description": "camera-space x, y, z per joint, m (null: missing)"},
+        "state": {"type": "array", "minItems": N_JOINTS, "maxItems": N_JOINTS,
+                  "items": {"type": "integer", "minimum": 0, "maximum": 2}},
+    },
+    "required": ["device_time_s", "joints", "state"],
+}
+
+
+class SensorStream(NamedTuple):
+    """One sensor's frames for :func:`write_skeleton_mcap`.
+
+    ``t`` (N,) on the common clock, s (finite, non-decreasing); ``device_time_s`` (N,) the sensor's own
+    stamps; ``joints`` (N, 25, 3) camera space, m (NaN allowed); ``state`` (N, 25) TrackingState.
+    """
+
+    name: str
+    t: np.ndarray
+    device_time_s: np.ndarray
+    joints: np.ndarray
+    state: np.ndarray
+
+
+class SkeletonMessage(NamedTuple):
+    """One frame read back: ``t`` on the common clock (s), the sensor's name, its own stamp
+    ``device_time_s``, ``joints`` (25, 3) camera space m (NaN where null), ``state`` (25,) int8."""
+
+    t: float
+    sensor: str
+    device_time_s: float
+    joints: np.ndarray
+    state: np.ndarray
+
+
+@dataclass(frozen=True)
+class SkeletonFile:
+    """What :func:`open_skeleton_mcap` finds in a file besides the messages.
+
+    Attributes
+    ----------
+    path : Path
+    sensors : tuple of str
+        In channel order.
+    poses : dict
+        ``sensor -> (R (3, 3), t (3,))``, ``p_lab = R @ p_cam + t`` (m).
+    bone_lengths : ndarray, shape (24,) or None
+        Static-trial Kinect bone lengths (``models/kinect_v2.toml`` order), m.
+    space : str
+        What the poses map into: ``"lab"`` or ``"<sensor> camera"``.
+    time_origin_s : float
+        Common-clock time of log time 0.
+    source : str
+        Free text: where the stream came from.
+    n_messages : int
+        Skeleton messages in the file (from its summary; -1 if it has none).
+    """
+
+    path: Path
+    sensors: tuple
+    poses: dict
+    bone_lengths: np.ndarray | None
+    space: str
+    time_origin_s: float
+    source: str
+    n_messages: int
+
+
+def _frame_json(device_time: float, joints: np.ndarray, state: np.ndarray) -> bytes:
+    coords = [[None if not math.isfinite(v) else v for v in row] for row in joints.tolist()]
+    return json.dumps({"device_time_s": device_time, "joints": coords, "state": state.tolist()},
+                      separators=(",", ":")).encode()
+
+
+def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: str = "lab",
+                        source: str = "") -> Path:
+    """Write Kinect streams as one MCAP file (the layout of the module docstring), atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+    streams : sequence of SensorStream
+    poses : dict
+        ``sensor -> (R (3, 3), t (3,))`` for every stream's sensor.
+    bone_lengths : array_like, shape (24,), optional
+    space : str
+        ``"lab"`` or ``"<sensor> camera"``.
+    source : str
+        Written into the calibration record.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ValueError
+        Malformed shapes, non-finite or decreasing times, a sensor without a pose.
+    """
+    from mcap.writer import Writer
+
+    streams = [SensorStream(*s) for s in streams]
+    times = []
+    for s in streams:
+        n = len(s.t)
+        if np.shape(s.joints) != (n, N_JOINTS, 3) or np.shape(s.state) != (n, N_JOINTS) or len(s.device_time_s) != n:
+            raise ValueError(f"stream {s.name}: joints must be ({n}, 25, 3), state ({n}, 25), "
+                             f"device_time_s ({n},)")
+        t = np.asarray(s.t, float)
+        if not np.isfinite(t).all() or (np.diff(t) < 0).any():
+            raise ValueError(f"stream {s.name}: times must be finite and non-decreasing")
+        if s.name not in poses:
+            raise ValueError(f"stream {s.name}: no pose given")
+        times.append(t)
+    t_all = np.concatenate(times) if times else np.zeros(0)
+    origin = float(np.floor(t_all.min())) if t_all.size else 0.0
+    cal = {
+        "space": space, "time_origin_s": origin, "source": source,
+        "sensors": {s.name: {"R": np.asarray(poses[s.name][0], float).tolist(),
+                             "t": np.asarray(poses[s.name][1], float).tolist()} for s in streams},
+        "bone_lengths_m": None if bone_lengths is None else
+        [None if not math.isfinite(v) else v for v in np.asarray(bone_lengths, float).tolist()],
+    }
+    # messages of all channels in log-time order (stable: at equal times the stream order), as a
+    # recorder would have written them
+    chan = np.concatenate([np.full(len(t), i) for i, t in enumerate(times)]) if times else np.zeros(0, int)
+    row = np.concatenate([np.arange(len(t)) for t in times]) if times else np.zeros(0, int)
+    order = np.argsort(t_all, kind="stable")
+    log_ns = np.round((t_all - origin) * 1e9).astype(np.int64)
+    with atomic_output(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="fusekin")
+        schema = w.register_schema(SCHEMA_NAME, "jsonschema", json.dumps(SKELETON_SCHEMA).encode())
+        ids = [w.register_channel(f"{TOPIC_PREFIX}{s.name}{TOPIC_SUFFIX}", "json", schema, {"sensor": s.name})
+               for s in streams]
+        w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": json.dumps(cal)})
+        for k in order.tolist():
+            s, r = streams[chan[k]], int(row[k])
+            w.add_message(ids[chan[k]], int(log_ns[k]), _frame_json(float(s.device_time_s[r]),
+                          np.asarray(s.joints[r], float), np.asarray(s.state[r]).astype(int)),
+                          int(log_ns[k]), sequence=r)
+        w.finish()
+    return Path(path)
+
+
+def _reader(fh, path):
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        return make_reader(fh)
+    except (McapError, ValueError, EOFError, OSError) as exc:
+        raise FormatError(path, f"not a readable MCAP file ({exc})") from None
+
+
+def _mcap_errors():
+    import struct
+
+    from mcap.exceptions import McapError
+    try:
+        from zstandard import ZstdError         # installed with mcap, which reads zstd chunks with it
+    except ImportError:  # pragma: no cover
+        ZstdError = McapError
+    # what a damaged file raises from the library and its decompressors: a short file makes the seeking
+    # reader seek before the start (OSError), a damaged chunk fails in zstd (ZstdError) or lz4
+    # (RuntimeError)
+    return (McapError, struct.error, ValueError, EOFError, KeyError, TypeError, UnicodeDecodeError, OSError,
+            ZstdError, RuntimeError)
+
+
+def _calibration(path, reader) -> dict:
+    records = [m for m in reader.iter_metadata() if m.name == CALIBRATION_RECORD]
+    if not records:
+        raise FormatError(path, f"no {CALIBRATION_RECORD!r} metadata record: not a fusekin skeleton "
+                                "stream (write one with `fusekin export-mcap`)")
+    meta = records[-1].metadata
+    if meta.get("version") != "1":
+        raise FormatError(path, f"{CALIBRATION_RECORD} version {meta.get('version')!r}, expected '1'")
+    try:
+        return json.loads(meta["json"])
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise FormatError(path, f"{CALIBRATION_RECORD} record: bad JSON ({exc})") from None
+
+
+def open_skeleton_mcap(path) -> SkeletonFile:
+    """Read the channels, calibration record and summary of a fusekin skeleton MCAP file.
+
+    Raises
+    ------
+    FormatError
+        Not an MCAP file, no calibration record, a pose that is not 3x3 / 3, a channel of another
+        schema than ``fusekin.KinectSkeleton`` under ``/kinect/``, or a sensor without a pose.
+    """
+    path = Path(path)
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    with fh:
+        reader = _reader(fh, path)
+        try:
+            cal = _calibration(path, reader)
+            summary = reader.get_summary()
+        except FormatError:
+            raise
+        except _mcap_errors() as exc:
+            raise FormatError(path, f"damaged MCAP file ({type(exc).__name__}: {exc})") from None
+    poses = {}
+    try:
+        for name, p in cal["sensors"].items():
+            R, t = np.asarray(p["R"], float), np.asarray(p["t"], float)
+            if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
+                raise FormatError(path, f"{CALIBRATION_RECORD}: sensor {name!r} pose must be a finite 3x3 R and 3-vector t")
+            poses[name] = (R, t)
+        bl = cal.get("bone_lengths_m")
+        bone_lengths = None if bl is None else np.array([np.nan if v is None else v for v in bl], float)
+        origin = float(cal["time_origin_s"])
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, FormatError):
+            raise
+        raise FormatError(path, f"{CALIBRATION_RECORD}: missing or malformed field ({exc})") from None
+    sensors, n = [], -1
+    if summary is not None:
+        for cid, ch in summary.channels.items():
+            if not ch.topic.startswith(TOPIC_PREFIX):
+                continue
+            schema = summary.schemas.get(ch.schema_id)
+            if schema is None or schema.name != SCHEMA_NAME or ch.message_encoding != "json":
+                raise FormatError(path, f"channel {ch.topic}: expected schema {SCHEMA_NAME} in json")
+            name = ch.metadata.get("sensor") or ch.topic[len(TOPIC_PREFIX):-len(TOPIC_SUFFIX)]
+            if name not in poses:
+                raise FormatError(path, f"channel {ch.topic}: sensor {name!r} has no pose in {CALIBRATION_RECORD}")
+            sensors.append(name)
+        if summary.statistics is not None:
+            n = sum(summary.statistics.channel_message_counts.get(cid, 0) for cid, ch in summary.channels.items()
+                    if ch.topic.startswith(TOPIC_PREFIX))
+    else:
+        sensors = list(poses)
+    return SkeletonFile(path, tuple(sensors), poses, bone_lengths, str(cal.get("space", "lab")), origin,
+                        str(cal.get("source", "")), n)
+
+
+def _decode(path, i, topic, data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
+    try:
+        msg = json.loads(data)
+        joints = np.array([[np.nan if v is None else v for v in row] for row in msg["joints"]], float)
+        state = np.asarray(msg["state"])
+        t_dev = float(msg["device_time_s"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"message {i} on {topic}: not a {SCHEMA_NAME} ({exc})", line=None) from None
+    if joints.shape != (N_JOINTS, 3) or state.shape != (N_JOINTS,):
+        raise FormatError(path, f"message {i} on {topic}: expected 25 joints of 3 coordinates and 25 states, "
+                                f"got {joints.shape} and {state.shape}")
+    if not np.isin(state, (0, 1, 2)).all() or state.dtype.kind not in "iu":
+        raise FormatError(path, f"message {i} on {topic}: TrackingState must be 0, 1 or 2")
+    return t_dev, joints, state.astype(np.int8)
+
+
+def iter_skeleton_messages(path, header: SkeletonFile | None = None) -> Iterator[SkeletonMessage]:
+    """The skeleton messages of a file in log-time order, one at a time (memory does not grow with
+    the file).
+
+    Raises
+    ------
+    FormatError
+        On a message that does not follow the schema (naming its index and topic), or a damaged file
+        (naming how many messages were read before the damage).
+    """
+    path = Path(path)
+    header = header or open_skeleton_mcap(path)
+    origin = header.time_origin_s
+    with open(path, "rb") as fh:
+        reader = _reader(fh, path)
+        i = 0
+        it = reader.iter_messages(log_time_order=True)
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except _mcap_errors() as exc:
+                raise FormatError(path, f"damaged MCAP file after {i} messages ({type(exc).__name__}: {exc})") from None
+            _, channel, message = item
+            if not channel.topic.startswith(TOPIC_PREFIX):
+                continue
+            sensor = channel.metadata.get("sensor") or channel.topic[len(TOPIC_PREFIX):-len(TOPIC_SUFFIX)]
+            if sensor not in header.poses:
+                raise FormatError(path, f"message {i} on {channel.topic}: sensor {sensor!r} has no pose")
+            t_dev, joints, state = _decode(path, i, channel.topic, message.data)
+            yield SkeletonMessage(origin + message.log_time * 1e-9, sensor, t_dev, joints, state)
+            i += 1

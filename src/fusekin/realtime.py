@@ -1,0 +1,263 @@
+"""The real-time mode: an online fuser fed one sensor frame at a time, and the replay of MCAP streams.
+
+The online fuser calls the very function the offline fuser loops over
+(:func:`fusekin.fusion.ukf.step`), with the filter alone (no smoother: an online estimate cannot wait
+for the future), so a replay reproduces the offline *filtered* skeleton
+(``fuse_streams(..., smooth=False)``) on the same output times. Output ticks run at ``rate_hz`` from the
+first frame that initialises the filter; a tick at time tau is emitted when the first frame later than
+tau arrives (frames stamped at tau itself are applied before it, as offline), or by :meth:`flush` at the
+end of the stream.
+
+Latency is measured per frame (wall time of the filter's work for that frame, including the ticks it
+releases), and a replay can be paced in real time (``speed=1``) or run as fast as possible.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from fusekin.fusion.engine import FLAG_PREDICTED
+from fusekin.fusion.ukf import FusionParams, Measurement, Tick, make_model, step
+
+
+class FusedFrame(NamedTuple):
+    """One online output: time (s, the stream's clock), ``joints`` (25, 3) m, ``cov`` (25, 3, 3) m^2,
+    ``sd`` (25,) m (``sqrt(trace(cov) / 3)``, as ``fused.csv``), ``flags`` (``FLAG_PREDICTED`` when no
+    frame updated any joint since the previous output)."""
+
+    t: float
+    joints: np.ndarray
+    cov: np.ndarray
+    sd: np.ndarray
+    flags: int
+
+
+class OnlineFuser:
+    """The fusion filter run one frame at a time.
+
+    Parameters
+    ----------
+    sensors : sequence of str
+        Sensor names, in the order of ``poses``' meaning below.
+    poses : dict
+        ``sensor -> (R (3, 3), t (3,))``, ``p_lab = R @ p_cam + t``, m.
+    bone_lengths : array_like, shape (24,), optional
+        Static-trial bone lengths (None: no bone constraints).
+    params : FusionParams, optional
+        Default: the models under ``models/``.
+    rate_hz : float
+        Output rate.
+
+    Notes
+    -----
+    ``push`` accepts frames in arrival order; one older than the filter's state is applied at the
+    state's time (``step``'s ``late`` rule) and counted in ``late``.
+    """
+
+    def __init__(self, sensors, poses: dict, bone_lengths=None, params: FusionParams | None = None,
+                 rate_hz: float = 30.0):
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        self.sensors = tuple(sensors)
+        self.index = {s: i for i, s in enumerate(self.sensors)}
+        self.model = make_model([poses[s] for s in self.sensors], bone_lengths, params, track_lag=False)
+        self.period = 1.0 / rate_hz
+        self.state = None
+        self.t0 = None          # time of the first output tick (the first usable frame)
+        self.k = 0              # index of the next tick
+        self.updated = False    # a frame updated a joint since the last tick
+        self.late = 0
+        self.gated = np.zeros((len(self.sensors), 25), np.int64)
+        self.frames = np.zeros(len(self.sensors), np.int64)
+
+    def _next_tick(self) -> float:
+        return self.t0 + self.k * self.period
+
+    def _tick(self) -> FusedFrame:
+        tau = self._next_tick()
+        self.state, _ = step(self.state, Tick(tau), self.model)
+        PX = self.state.PX
+        cov = PX[:, :3, :3].copy()
+        out = FusedFrame(tau, PX[:, :3, -1].copy(), cov, np.sqrt(np.trace(cov, axis1=-2, axis2=-1) / 3.0),
+                         0 if self.updated else FLAG_PREDICTED)
+        self.updated = False
+        self.k += 1
+        return out
+
+    def push(self, t: float, sensor: str, joints, state) -> list[FusedFrame]:
+        """Apply one frame; returns the outputs whose time it passed (before applying it).
+
+        Parameters
+        ----------
+        t : float
+            Frame time on the stream's clock, s.
+        sensor : str
+        joints : array_like, shape (25, 3)
+            Camera space, m (NaN allowed).
+        state : array_like of int, shape (25,)
+            TrackingState.
+        """
+        s = self.index[sensor]
+        out = []
+        if self.t0 is not None:
+            while self._next_tick() < t:
+                out.append(self._tick())
+        before = self.state
+        self.state, info = step(self.state, Measurement(float(t), s, np.asarray(joints, float),
+                                                        np.asarray(state)), self.model)
+        self.frames[s] += 1
+        if before is None and self.state is not None:
+            self.t0, self.k = float(self.state.t), 0
+            self.updated = True
+        elif before is not None:
+            self.updated |= bool(info.accepted.any())
+            self.gated[s] += info.gated
+            self.late += int(info.late)
+        return out
+
+    def flush(self, t_end: float) -> list[FusedFrame]:
+        """The outputs due up to and including ``t_end`` (the end of the stream)."""
+        out = []
+        if self.t0 is not None:
+            while self._next_tick() <= t_end + 1e-12:
+                out.append(self._tick())
+        return out
+
+
+@dataclass
+class ReplayResult:
+    """What :func:`replay` produced: the outputs stacked on time (``t`` (K,), ``joints`` (K, 25, 3),
+    ``cov`` (K, 25, 3, 3), ``sd`` (K, 25), ``flags`` (K,)), per frame the filter's latency in seconds
+    (``latency_s``, (N,)), how far a paced replay fell behind its schedule at worst (``behind_s``),
+    the stream duration and the wall time, and the fuser (its counters)."""
+
+    t: np.ndarray
+    joints: np.ndarray
+    cov: np.ndarray
+    sd: np.ndarray
+    flags: np.ndarray
+    latency_s: np.ndarray
+    stream_s: float
+    wall_s: float
+    behind_s: float
+    fuser: OnlineFuser = field(repr=False)
+
+    def latency_summary(self) -> dict:
+        """Median, 99th percentile and maximum per-frame latency (microseconds), frames, outputs, and
+        the stream-to-wall time ratio (how many times faster than real time the replay could run)."""
+        lat = self.latency_s * 1e6
+        return {"frames": int(lat.size), "outputs": int(self.t.size),
+                "median_us": float(np.median(lat)) if lat.size else float("nan"),
+                "p99_us": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+                "max_us": float(lat.max()) if lat.size else float("nan"),
+                "realtime_factor": self.stream_s / max(float(self.latency_s.sum()), 1e-12),
+                "behind_s": self.behind_s}
+
+
+def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None) -> ReplayResult:
+    """Feed messages (objects with ``t``, ``sensor``, ``joints``, ``state``, in arrival order) through an
+    online fuser.
+
+    Parameters
+    ----------
+    messages : iterable
+        E.g. :func:`fusekin.io.mcap.iter_skeleton_messages`.
+    fuser : OnlineFuser
+    speed : float, optional
+        Pace the replay: message i is released no earlier than ``(t_i - t_0) / speed`` seconds of wall
+        time after the start (1 = real time). None: as fast as possible.
+
+    Returns
+    -------
+    ReplayResult
+    """
+    frames, lat = [], []
+    t_first = t_last = None
+    behind = 0.0
+    wall0 = time.perf_counter()
+    for m in messages:
+        if t_first is None:
+            t_first = m.t
+        t_last = m.t
+        if speed is not None:
+            due = wall0 + (m.t - t_first) / speed
+            now = time.perf_counter()
+            if now < due:
+                time.sleep(due - now)
+            else:
+                behind = max(behind, now - due)
+        c0 = time.perf_counter()
+        frames += fuser.push(m.t, m.sensor, m.joints, m.state)
+        lat.append(time.perf_counter() - c0)
+    if t_last is not None:
+        frames += fuser.flush(t_last)
+    wall = time.perf_counter() - wall0
+    K = len(frames)
+    return ReplayResult(
+        t=np.array([f.t for f in frames]),
+        joints=np.array([f.joints for f in frames]).reshape(K, 25, 3),
+        cov=np.array([f.cov for f in frames]).reshape(K, 25, 3, 3),
+        sd=np.array([f.sd for f in frames]).reshape(K, 25),
+        flags=np.array([f.flags for f in frames], np.uint8),
+        latency_s=np.array(lat), stream_s=0.0 if t_first is None else float(t_last - t_first),
+        wall_s=wall, behind_s=behind, fuser=fuser)
+
+
+def replay_mcap(path, speed: float | None = None, params: FusionParams | None = None,
+                rate_hz: float = 30.0) -> ReplayResult:
+    """Replay a fusekin skeleton MCAP file (:mod:`fusekin.io.mcap`) through an :class:`OnlineFuser`
+    built from its calibration record."""
+    from fusekin.io.mcap import iter_skeleton_messages, open_skeleton_mcap
+
+    header = open_skeleton_mcap(path)
+    fuser = OnlineFuser(header.sensors, header.poses, header.bone_lengths, params, rate_hz)
+    return replay(iter_skeleton_messages(path, header), fuser, speed)
+
+
+def export_trial_mcap(run, trial, path, corrected: bool = True):
+    """Write one trial of a session as the skeleton stream a live recording would have given: every
+    aligned Kinect's frames on the trial's common clock (the reference clock through the session's clock
+    alignment), the sensors' poses and the static-trial bone lengths in the calibration record.
+
+    Parameters
+    ----------
+    run : fusekin.pipeline.SessionRun
+    trial : fusekin.io.session.Trial
+    path : str or Path
+    corrected : bool
+        Write the joints with the session's joint-offset calibration removed (what the offline pipeline
+        fuses, so that a replay reproduces it; the default), or as the sensors reported them. The
+        calibration's segment frames are carried along each trial (:mod:`fusekin.fusion.bias`), which an
+        online fuser does not do yet: a live stream would come uncorrected.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    fusekin.align.AlignmentError
+        When the trial has no aligned Kinect.
+    """
+    from fusekin.align import AlignmentError
+    from fusekin.io.mcap import SensorStream, write_skeleton_mcap
+
+    session, al = run.session, run.alignment
+    recs = run.recs(trial)
+    streams = []
+    for k in session.kinects:
+        if k not in recs or (trial.id, k) not in al.clocks:
+            continue
+        rec = al.corrected(k, recs[k]) if corrected else recs[k]
+        streams.append(SensorStream(k, al.clocks[(trial.id, k)].to_reference(rec.t), rec.t, rec.joints, rec.state))
+    if not streams:
+        raise AlignmentError(f"trial {trial.id}: no aligned Kinect recording to export")
+    poses = {s.name: (al.poses[s.name].R, al.poses[s.name].t) for s in streams}
+    return write_skeleton_mcap(path, streams, poses, run.bone_lengths, space=al.frame,
+                               source=f"session {session.subject}, trial {trial.id}; joints "
+                                      + ("with the joint-offset calibration removed" if corrected
+                                         else "as reported"))

@@ -1,0 +1,269 @@
+"""The real-time mode: MCAP skeleton streams (written and read by the real mcap library), the online
+fuser, and its replay against the offline filter."""
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.writer import Writer
+
+from fusekin import FormatError
+from fusekin.cli import main
+from fusekin.fusion.engine import FLAG_PREDICTED, fuse_streams
+from fusekin.io.mcap import (
+    CALIBRATION_RECORD,
+    SensorStream,
+    iter_skeleton_messages,
+    open_skeleton_mcap,
+    write_skeleton_mcap,
+)
+from fusekin.io.outputs import read_table
+from fusekin.io.session import read_session
+from fusekin.pipeline import SessionRun
+from fusekin.realtime import OnlineFuser, export_trial_mcap, replay, replay_mcap
+from fusekin.simulate.cohort import simulate_cohort
+from test_ukf import POSES, bone_lengths, make_streams
+
+
+def synthetic_mcap(path, duration=2.0, seed=0, nan_joint=None):
+    streams = make_streams(duration=duration, seed=seed)
+    sensors = []
+    for name, t, z, st, R, tc in streams:
+        z = z.copy()
+        st = st.copy()
+        if nan_joint is not None:
+            z[5:9, nan_joint] = np.nan
+            st[5:9, nan_joint] = 0
+        st[10:12, 3] = 1                                   # a few Inferred samples
+        sensors.append(SensorStream(name, t + 100.25, t * 1.0001 + 7.0, z, st))
+    poses = {s[0]: (s[4], s[5]) for s in streams}
+    write_skeleton_mcap(path, sensors, poses, bone_lengths(), source="synthetic")
+    return sensors, poses
+
+
+def offline_filter(path, t_out):
+    """fuse_streams (filter only) on the frames as read back from the file."""
+    header = open_skeleton_mcap(path)
+    msgs = list(iter_skeleton_messages(path, header))
+    streams = []
+    for k in header.sensors:
+        m = [x for x in msgs if x.sensor == k]
+        streams.append((k, np.array([x.t for x in m]), np.array([x.joints for x in m]),
+                        np.array([x.state for x in m]), *header.poses[k]))
+    return fuse_streams(streams, t_out, header.bone_lengths, smooth=False)
+
+
+# ------------------------------------------------------------------------------------------- MCAP
+
+def test_mcap_round_trip_keeps_frames_states_nans_and_calibration(tmp_path):
+    p = tmp_path / "s.mcap"
+    sensors, poses = synthetic_mcap(p, nan_joint=7)
+    h = open_skeleton_mcap(p)
+    assert h.sensors == ("k0", "k1") and h.space == "lab" and h.source == "synthetic"
+    assert h.n_messages == sum(len(s.t) for s in sensors)
+    for k, (R, t) in poses.items():
+        np.testing.assert_array_equal(h.poses[k][0], R)
+        np.testing.assert_array_equal(h.poses[k][1], t)
+    np.testing.assert_array_equal(h.bone_lengths, bone_lengths())
+    msgs = list(iter_skeleton_messages(p))
+    times = [m.t for m in msgs]
+    assert times == sorted(times)                          # one stream, in log-time order
+    for s in sensors:
+        m = [x for x in msgs if x.sensor == s.name]
+        assert len(m) == len(s.t)
+        np.testing.assert_allclose([x.t for x in m], s.t, atol=1e-9, rtol=0)   # nanosecond log times
+        np.testing.assert_array_equal([x.device_time_s for x in m], s.device_time_s)
+        np.testing.assert_array_equal(np.array([x.joints for x in m]), s.joints)   # NaN where NaN
+        np.testing.assert_array_equal(np.array([x.state for x in m]), s.state)
+
+
+def test_mcap_messages_are_json_with_a_json_schema_any_tool_can_read(tmp_path):
+    from mcap.reader import make_reader
+    p = tmp_path / "s.mcap"
+    synthetic_mcap(p, duration=0.2)
+    with open(p, "rb") as fh:
+        r = make_reader(fh)
+        schema, channel, message = next(r.iter_messages())
+        assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+        assert channel.topic == "/kinect/k0/skeleton"
+        doc = json.loads(message.data)
+        assert set(doc) == {"device_time_s", "joints", "state"} and len(doc["joints"]) == 25
+        assert json.loads(schema.data)["required"] == ["device_time_s", "joints", "state"]
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+        assert json.loads(meta[CALIBRATION_RECORD]["json"])["sensors"].keys() == {"k0", "k1"}
+
+
+def test_writer_refuses_bad_streams(tmp_path):
+    (_, t, z, st, R, tc), = make_streams(duration=0.5)[:1]
+    with pytest.raises(ValueError, match="no pose"):
+        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t, t, z, st)], {})
+    with pytest.raises(ValueError, match="non-decreasing"):
+        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t[::-1], t, z, st)], {"k0": (R, tc)})
+    with pytest.raises(ValueError, match="25, 3"):
+        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t, t, z[:, :3], st)], {"k0": (R, tc)})
+    assert not (tmp_path / "a.mcap").exists()
+
+
+def test_bad_files_raise_format_error_naming_the_file_and_leave_it_unchanged(tmp_path):
+    text = tmp_path / "not.mcap"
+    text.write_text("time_s,SpineBase_x\n")
+    with pytest.raises(FormatError, match="not.mcap"):
+        open_skeleton_mcap(text)
+
+    good = tmp_path / "good.mcap"
+    synthetic_mcap(good, duration=1.0)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])                # truncated mid-file: no summary, broken chunk
+    digest = hashlib.sha256(cut.read_bytes()).hexdigest()
+    with pytest.raises(FormatError, match="cut.mcap"):
+        list(iter_skeleton_messages(cut))
+    assert hashlib.sha256(cut.read_bytes()).hexdigest() == digest
+
+    plain = tmp_path / "plain.mcap"                        # an MCAP file, but not a fusekin stream
+    with open(plain, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        w.finish()
+    with pytest.raises(FormatError, match="fusekin.calibration"):
+        open_skeleton_mcap(plain)
+
+    # a message that breaks the schema (24 joints)
+    with open(tmp_path / "bad2.mcap", "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("fusekin.KinectSkeleton", "jsonschema", b"{}")
+        cid = w.register_channel("/kinect/k0/skeleton", "json", sid, {"sensor": "k0"})
+        w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": json.dumps(
+            {"space": "lab", "time_origin_s": 0.0, "sensors": {"k0": {"R": np.eye(3).tolist(), "t": [0, 0, 0]}},
+             "bone_lengths_m": None})})
+        w.add_message(cid, 1000, json.dumps({"device_time_s": 0.0, "joints": [[0, 0, 1]] * 24,
+                                             "state": [2] * 25}).encode(), 1000)
+        w.finish()
+    with pytest.raises(FormatError, match=r"message 0 on /kinect/k0/skeleton.*25 joints"):
+        list(iter_skeleton_messages(tmp_path / "bad2.mcap"))
+
+
+@pytest.fixture(scope="module")
+def good_bytes(tmp_path_factory):
+    p = tmp_path_factory.mktemp("mc") / "good.mcap"
+    synthetic_mcap(p, duration=0.3)
+    return p.read_bytes()
+
+
+@settings(max_examples=150)
+@given(data=st.data())
+def test_mangled_mcap_gives_format_error_or_frames_never_another_exception(good_bytes, tmp_path_factory, data):
+    raw = bytearray(good_bytes)
+    cut = data.draw(st.integers(0, len(raw)))
+    flips = data.draw(st.lists(st.tuples(st.integers(0, len(raw) - 1), st.integers(0, 255)), max_size=6))
+    for i, v in flips:
+        raw[i] = v
+    p = tmp_path_factory.mktemp("mangled") / "m.mcap"
+    p.write_bytes(bytes(raw[:cut]) if data.draw(st.booleans()) else bytes(raw))
+    try:
+        for m in iter_skeleton_messages(p):
+            assert m.joints.shape == (25, 3) and m.state.shape == (25,)
+    except FormatError as exc:
+        assert "m.mcap" in str(exc)
+
+
+# ------------------------------------------------------------------------------- online fusion
+
+def test_replay_is_the_offline_filter_to_the_bit(tmp_path):
+    p = tmp_path / "s.mcap"
+    synthetic_mcap(p, duration=3.0, nan_joint=11)
+    r = replay_mcap(p)
+    assert len(r.t) == pytest.approx(3.0 * 30, abs=2)
+    np.testing.assert_allclose(np.diff(r.t), 1 / 30, rtol=1e-9)
+    off = offline_filter(p, r.t)
+    np.testing.assert_array_equal(r.joints, off.joints)
+    np.testing.assert_array_equal(r.cov, off.cov)
+    np.testing.assert_array_equal(r.sd, off.sd)
+    np.testing.assert_array_equal(r.flags, off.flags)
+    assert np.isfinite(r.joints).all()
+    s = r.latency_summary()
+    assert s["frames"] == open_skeleton_mcap(p).n_messages and s["outputs"] == len(r.t)
+    assert s["median_us"] > 0 and s["realtime_factor"] > 0
+
+
+def test_online_fuser_ticks_emission_rules():
+    (name0, t0, z0, st0, R0, c0), (name1, t1, z1, st1, R1, c1) = make_streams(duration=1.0)
+    f = OnlineFuser(["k0", "k1"], {"k0": (R0, c0), "k1": (R1, c1)}, bone_lengths(), rate_hz=30.0)
+    blank = np.full((25, 3), np.nan)
+    assert f.push(0.0, "k0", blank, np.zeros(25)) == []    # nothing usable: no estimate, no output
+    assert f.state is None
+    assert f.push(t0[0], "k0", z0[0], st0[0]) == []       # initialises; the first tick is at its time
+    out = f.push(t0[0], "k1", z1[0], st1[0])              # a frame at the tick's time comes before it
+    assert out == []
+    out = f.push(t0[0] + 0.05, "k0", z0[1], st0[1])       # passes the ticks at +0 and +1/30
+    assert [o.t for o in out] == pytest.approx([t0[0], t0[0] + 1 / 30])
+    assert out[0].flags == 0 and out[1].flags == FLAG_PREDICTED   # nothing arrived in (t0, t0 + 1/30]
+    late_before = f.late
+    f.push(t0[0] + 0.01, "k1", z1[1], st1[1])             # older than the state: applied late
+    assert f.late == late_before + 1
+    rest = f.flush(t0[0] + 0.2)
+    assert rest[-1].t <= t0[0] + 0.2 + 1e-9 and len(rest) == 5
+    assert all(np.isfinite(o.joints).all() and (o.sd > 0).all() for o in rest)
+    with pytest.raises(ValueError, match="rate_hz"):
+        OnlineFuser(["k0"], {"k0": (R0, c0)}, rate_hz=0)
+
+
+def test_paced_replay_takes_at_least_the_stream_time_over_the_speed(tmp_path):
+    p = tmp_path / "s.mcap"
+    synthetic_mcap(p, duration=0.5)
+    r = replay_mcap(p, speed=10.0)
+    assert r.wall_s >= r.stream_s / 10.0 and r.behind_s >= 0.0
+
+
+# ------------------------------------------------------------------------------ sessions, CLI
+
+@pytest.fixture(scope="module")
+def session_root(tmp_path_factory):
+    return simulate_cohort("quick", tmp_path_factory.mktemp("rt"), subjects=1)[0]
+
+
+def test_export_a_session_trial_and_replay_it(session_root, tmp_path):
+    s = read_session(session_root)
+    run = SessionRun(s)
+    trial = s.trials[0]
+    p = export_trial_mcap(run, trial, tmp_path / "trial.mcap")
+    h = open_skeleton_mcap(p)
+    assert set(h.sensors) == set(s.kinects) and trial.id in h.source
+    for k in h.sensors:
+        np.testing.assert_array_equal(h.poses[k][0], run.alignment.poses[k].R)
+    np.testing.assert_array_equal(h.bone_lengths, run.bone_lengths)
+    r = replay_mcap(p)
+    off = offline_filter(p, r.t)
+    np.testing.assert_array_equal(r.joints, off.joints)
+    # the stream is the pipeline's input: its frames are the corrected recordings on the reference clock
+    msgs = [m for m in iter_skeleton_messages(p) if m.sensor == h.sensors[0]]
+    k = h.sensors[0]
+    rec = run.alignment.corrected(k, run.recs(trial)[k])
+    np.testing.assert_array_equal(np.array([m.joints for m in msgs]), rec.joints)
+    np.testing.assert_allclose([m.t for m in msgs], run.alignment.clocks[(trial.id, k)].to_reference(rec.t),
+                               atol=1e-9, rtol=0)
+
+
+def test_cli_export_and_replay(session_root, tmp_path, capsys):
+    s = read_session(session_root)
+    trial = s.trials[0].id
+    mc = tmp_path / "t.mcap"
+    assert main(["export-mcap", str(session_root), "--trial", trial, "--out", str(mc)]) == 0
+    out = tmp_path / "fused.csv"
+    assert main(["replay", str(mc), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "per frame" in printed and str(out) in printed
+    header, table = read_table(out)
+    assert header[0] == "time_s" and header[-1] == "ThumbRight_sd" and table.shape[1] == 101
+    assert np.isfinite(table).all()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n garbage")
+    assert main(["replay", str(bad), "--out", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.mcap" in err[0]
+    assert not (tmp_path / "x.csv").exists()
+    assert Path(mc).exists()
