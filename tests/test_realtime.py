@@ -148,16 +148,16 @@ def test_bad_files_raise_format_error_naming_the_file_and_leave_it_unchanged(tmp
 
 
 @pytest.fixture(scope="module")
-def good_bytes(tmp_path_factory):
+def good_file(tmp_path_factory):
     p = tmp_path_factory.mktemp("mc") / "good.mcap"
     synthetic_mcap(p, duration=0.3)
-    return p.read_bytes()
+    return p
 
 
 @settings(max_examples=150)
 @given(data=st.data())
-def test_mangled_mcap_gives_format_error_or_frames_never_another_exception(good_bytes, tmp_path_factory, data):
-    raw = bytearray(good_bytes)
+def test_mangled_mcap_gives_format_error_or_frames_never_another_exception(good_file, tmp_path_factory, data):
+    raw = bytearray(good_file.read_bytes())
     cut = data.draw(st.integers(0, len(raw)))
     flips = data.draw(st.lists(st.tuples(st.integers(0, len(raw) - 1), st.integers(0, 255)), max_size=6))
     for i, v in flips:

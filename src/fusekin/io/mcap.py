@@ -193,12 +193,11 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
 
 
 def _reader(fh, path):
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     try:
         return make_reader(fh)
-    except (McapError, ValueError, EOFError, OSError) as exc:
+    except _mcap_errors() as exc:
         raise FormatError(path, f"not a readable MCAP file ({exc})") from None
 
 
@@ -212,9 +211,9 @@ def _mcap_errors():
         ZstdError = McapError
     # what a damaged file raises from the library and its decompressors: a short file makes the seeking
     # reader seek before the start (OSError), a damaged chunk fails in zstd (ZstdError) or lz4
-    # (RuntimeError)
+    # (RuntimeError), a damaged length field overflows (OverflowError) or asks for too much (MemoryError)
     return (McapError, struct.error, ValueError, EOFError, KeyError, TypeError, UnicodeDecodeError, OSError,
-            ZstdError, RuntimeError)
+            ZstdError, RuntimeError, OverflowError, MemoryError, IndexError)
 
 
 def _calibration(path, reader) -> dict:
