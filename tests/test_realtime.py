@@ -171,6 +171,30 @@ def test_mangled_mcap_gives_format_error_or_frames_never_another_exception(good_
         assert "m.mcap" in str(exc)
 
 
+def test_inspect_and_read_know_mcap_streams(tmp_path, capsys):
+    from fusekin.io import read, sniff_format
+    from fusekin.summary import summarize_path
+    p = tmp_path / "two.mcap"
+    sensors, _ = synthetic_mcap(p, duration=0.5)
+    assert sniff_format(p) == "mcap"
+    s = summarize_path(p)
+    assert s["kind"] == "file" and s["sensors"] == ["k0", "k1"]
+    assert [st["frames"] for st in s["streams"]] == [len(x.t) for x in sensors]
+    assert s["streams"][0]["clock_start_s"] == pytest.approx(sensors[0].device_time_s[0])   # the sensor's clock
+    assert s["streams"][0]["states"]["head"]["inferred"] > 0                               # the Inferred samples
+    assert main(["inspect", str(p)]) == 0
+    assert "[k1]" in capsys.readouterr().out
+    with pytest.raises(FormatError, match="holds 2 sensors"):
+        read(p)
+    one = tmp_path / "one.mcap"
+    (_, t, z, st, R, tc), = make_streams(duration=0.5)[:1]
+    write_skeleton_mcap(one, [SensorStream("k0", t, t + 3.0, z, st)], {"k0": (R, tc)})
+    rec = read(one)
+    np.testing.assert_array_equal(rec.joints, z)
+    np.testing.assert_array_equal(rec.t, t + 3.0)
+    np.testing.assert_allclose(rec.meta["stream_t"], t, atol=1e-9, rtol=0)
+
+
 # ------------------------------------------------------------------------------- online fusion
 
 def test_replay_is_the_offline_filter_to_the_bit(tmp_path):

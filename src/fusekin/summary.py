@@ -113,6 +113,8 @@ def summarize_file(path: str | Path, fmt: str | None = None, marker_set: str | N
     """
     path = Path(path)
     fmt = fmt or sniff_format(path)
+    if fmt == "mcap":
+        return summarize_mcap(path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rec = read(path, fmt)
@@ -124,6 +126,24 @@ def summarize_file(path: str | Path, fmt: str | None = None, marker_set: str | N
     out["format"] = fmt
     out["problems"] = [str(w.message) for w in caught] + out["problems"]
     return out
+
+
+def summarize_mcap(path: str | Path) -> dict:
+    """Summary of a skeleton MCAP stream: its calibration record, and each sensor's frames as a Kinect
+    recording (clock = the sensor's own stamps) in ``streams``."""
+    from fusekin.io.mcap import read_skeleton_recordings
+
+    header, recs = read_skeleton_recordings(path)
+    streams = []
+    for name, rec in recs.items():
+        s = summarize_kinect(rec)
+        s.update(path=f"{path} [{name}]", format="mcap")
+        streams.append(s)
+    t = [r.meta["stream_t"] for r in recs.values() if r.t.size]
+    span = (min(x[0] for x in t), max(x[-1] for x in t)) if t else (float("nan"), float("nan"))
+    return {"path": str(path), "format": "mcap", "device": "mcap_stream", "sensors": list(recs),
+            "space": header.space, "source": header.source, "stream_start_s": span[0], "stream_end_s": span[1],
+            "bone_lengths": header.bone_lengths is not None, "streams": streams, "problems": [], "notes": []}
 
 
 def summarize_session(path: str | Path) -> dict:

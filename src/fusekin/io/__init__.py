@@ -18,6 +18,7 @@ KINECT_READERS = {
     "ntu_skeleton": "fusekin.io.ntu:read_ntu_skeleton",
     "laban_csv": "fusekin.io.laban:read_laban_csv",
     "uiprmd_kinect": "fusekin.io.uiprmd:read_uiprmd_kinect",
+    "mcap": "fusekin.io.mcap:read_mcap_kinect",
 }
 MARKER_READERS = {
     "qtm_tsv": "fusekin.io.qtm_tsv:read_qtm_tsv",
@@ -59,6 +60,8 @@ def sniff_format(path: str | Path) -> str:
         return "trc"
     if stem.endswith(".skeleton"):
         return "ntu_skeleton"
+    if name.endswith(".mcap"):
+        return "mcap"
     if "ui_prmd" in str(path).lower() or "positions.txt" in stem:
         return "uiprmd_vicon" if "vicon" in str(path).lower() else "uiprmd_kinect"
     head = read_bytes(path)[:4096].decode("latin-1", errors="replace")

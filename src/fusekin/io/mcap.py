@@ -337,3 +337,48 @@ def iter_skeleton_messages(path, header: SkeletonFile | None = None) -> Iterator
             t_dev, joints, state = _decode(path, i, channel.topic, message.data)
             yield SkeletonMessage(origin + message.log_time * 1e-9, sensor, t_dev, joints, state)
             i += 1
+
+
+def read_skeleton_recordings(path) -> tuple[SkeletonFile, dict]:
+    """Every sensor's frames of a skeleton MCAP file as :class:`~fusekin.recording.KinectRecording`.
+
+    Returns
+    -------
+    header : SkeletonFile
+    recordings : dict
+        ``sensor -> KinectRecording`` with ``t`` the sensor's own stamps (``device_time_s``, as a Kinect
+        CSV's ``time_s``) and ``meta["stream_t"]`` the frames' times on the stream's common clock.
+    """
+    from fusekin.recording import KinectRecording
+
+    header = open_skeleton_mcap(path)
+    per: dict = {s: ([], [], [], []) for s in header.sensors}
+    for m in iter_skeleton_messages(path, header):
+        t_dev, t_log, joints, state = per.setdefault(m.sensor, ([], [], [], []))
+        t_dev.append(m.device_time_s)
+        t_log.append(m.t)
+        joints.append(m.joints)
+        state.append(m.state)
+    recs = {}
+    for s, (t_dev, t_log, joints, state) in per.items():
+        n = len(t_dev)
+        recs[s] = KinectRecording(np.asarray(t_dev, float), np.asarray(joints, float).reshape(n, N_JOINTS, 3),
+                                  np.asarray(state, np.int8).reshape(n, N_JOINTS), source=f"{path}#{s}",
+                                  format="mcap", meta={"sensor": s, "stream_t": np.asarray(t_log, float)})
+    return header, recs
+
+
+def read_mcap_kinect(path):
+    """The one sensor of a single-sensor skeleton MCAP file, as a KinectRecording (the reader that
+    ``fusekin.io.read`` uses; a file of several sensors is a case for ``fusekin replay``).
+
+    Raises
+    ------
+    FormatError
+        When the file holds no sensor or more than one.
+    """
+    header, recs = read_skeleton_recordings(path)
+    if len(recs) != 1:
+        raise FormatError(path, f"holds {len(recs)} sensors ({', '.join(recs) or 'none'}), not one: "
+                                "fuse a multi-sensor stream with `fusekin replay`")
+    return next(iter(recs.values()))

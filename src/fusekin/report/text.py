@@ -12,6 +12,15 @@ def format_file_summary(s: dict, indent: str = "") -> list[str]:
     if s.get("unreadable"):
         out += [f"{i2}UNREADABLE: {p}" for p in s["problems"]]
         return out
+    if "streams" in s:                      # an MCAP skeleton stream: one recording per sensor
+        out.append(f"{i2}format mcap, sensors {', '.join(s['sensors'])}, poses into {s['space']} space, "
+                   f"bone lengths {'given' if s['bone_lengths'] else 'absent'}; stream clock "
+                   f"{s['stream_start_s']:.6f} .. {s['stream_end_s']:.6f} s")
+        if s.get("source"):
+            out.append(f"{i2}source: {s['source']}")
+        for st in s["streams"]:
+            out += format_file_summary(st, i2)
+        return out
     out.append(f"{i2}format {s['format']}, device {s['device']}")
     rate = s.get("rate_hz")
     out.append(f"{i2}{s['frames']} frames" + (f", {rate:.3f} Hz measured" if rate else "")
