@@ -291,3 +291,8 @@ def test_cli_export_and_replay(session_root, tmp_path, capsys):
     assert len(err) == 1 and "bad.mcap" in err[0]
     assert not (tmp_path / "x.csv").exists()
     assert Path(mc).exists()
+    for flag in ("--speed", "--rate"):
+        with pytest.raises(SystemExit) as exc:                 # argparse: usage and exit status 2
+            main(["replay", str(mc), "--out", str(tmp_path / "x.csv"), flag, "0"])
+        assert exc.value.code == 2
+    assert "must be a positive number" in capsys.readouterr().err

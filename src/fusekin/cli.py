@@ -151,12 +151,20 @@ def _cmd_export_mcap(args) -> int:
     return _each_trial(args, "skeleton", lambda run, tr: None, write, ext=".mcap")
 
 
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
 def _cmd_replay(args) -> int:
     from fusekin.io.outputs import write_fused_csv
     from fusekin.realtime import replay_mcap
 
-    if args.speed is not None and not args.speed > 0:
-        raise FormatError(None, f"--speed must be positive, got {args.speed}")
     res = replay_mcap(args.mcap, speed=args.speed, rate_hz=args.rate)
     write_fused_csv(args.out, res.t, res.joints, res.sd, comments=[
         f"fusekin replay: {args.mcap}, online filter (no smoother), {args.rate:g} Hz",
@@ -263,9 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "fused.csv; prints the per-frame latency. --speed paces the replay (1 = real time).")
     sp.add_argument("mcap", help="an MCAP skeleton stream")
     sp.add_argument("--out", required=True, help="output fused.csv")
-    sp.add_argument("--speed", type=float, default=None,
+    sp.add_argument("--speed", type=_positive, default=None,
                     help="replay pace relative to real time (default: as fast as possible)")
-    sp.add_argument("--rate", type=float, default=30.0, help="output rate, Hz (default 30)")
+    sp.add_argument("--rate", type=_positive, default=30.0, help="output rate, Hz (default 30)")
     sp.set_defaults(func=_cmd_replay)
 
     sp = sub.add_parser(
