@@ -146,6 +146,19 @@ def test_bad_files_raise_format_error_naming_the_file_and_leave_it_unchanged(tmp
     with pytest.raises(FormatError, match=r"message 0 on /kinect/k0/skeleton.*25 joints"):
         list(iter_skeleton_messages(tmp_path / "bad2.mcap"))
 
+    for cal, why in [({"space": "lab", "time_origin_s": 0.0, "sensors": {"k0": {"R": [[1, 0], [0, 1]], "t": [0, 0, 0]}}},
+                      "finite 3x3"),
+                     ({"space": "lab", "sensors": {}}, "missing or malformed"),
+                     ("not json", "bad JSON")]:
+        p = tmp_path / "badcal.mcap"
+        with open(p, "wb") as fh:
+            w = Writer(fh)
+            w.start()
+            w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": cal if isinstance(cal, str) else json.dumps(cal)})
+            w.finish()
+        with pytest.raises(FormatError, match=why):
+            open_skeleton_mcap(p)
+
 
 @pytest.fixture(scope="module")
 def good_file(tmp_path_factory):

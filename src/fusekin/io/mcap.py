@@ -253,20 +253,19 @@ def open_skeleton_mcap(path) -> SkeletonFile:
             raise
         except _mcap_errors() as exc:
             raise FormatError(path, f"damaged MCAP file ({type(exc).__name__}: {exc})") from None
-    poses = {}
     try:
-        for name, p in cal["sensors"].items():
-            R, t = np.asarray(p["R"], float), np.asarray(p["t"], float)
-            if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
-                raise FormatError(path, f"{CALIBRATION_RECORD}: sensor {name!r} pose must be a finite 3x3 R and 3-vector t")
-            poses[name] = (R, t)
+        sensors_cal = dict(cal["sensors"])
         bl = cal.get("bone_lengths_m")
         bone_lengths = None if bl is None else np.array([np.nan if v is None else v for v in bl], float)
         origin = float(cal["time_origin_s"])
+        raw_poses = {name: (np.asarray(p["R"], float), np.asarray(p["t"], float)) for name, p in sensors_cal.items()}
     except (KeyError, TypeError, ValueError) as exc:
-        if isinstance(exc, FormatError):
-            raise
         raise FormatError(path, f"{CALIBRATION_RECORD}: missing or malformed field ({exc})") from None
+    poses = {}
+    for name, (R, t) in raw_poses.items():
+        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
+            raise FormatError(path, f"{CALIBRATION_RECORD}: sensor {name!r} pose must be a finite 3x3 R and 3-vector t")
+        poses[name] = (R, t)
     sensors, n = [], -1
     if summary is not None:
         for cid, ch in summary.channels.items():
