@@ -6,11 +6,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusekin.fusion.bias import (
+    OnlineOffsets,
+    _cross,
     apply_offsets,
     detached_joints,
     estimate_offsets,
     fit_pose,
     offset_segments,
+    offsets_from_dict,
+    offsets_to_dict,
     static_frames,
     static_lengths,
     transported_frames,
@@ -155,6 +159,39 @@ def test_a_joint_pulled_off_its_bone_is_left_as_reported():
     leg = [J["KneeRight"], J["AnkleRight"]]
     np.testing.assert_allclose(out[10:15, leg], K[10:15, leg])
     assert np.linalg.norm(out[:10, J["KneeRight"]] - A[:10, J["KneeRight"]], axis=-1).max() < 1e-6
+
+
+def test_online_correction_is_the_trial_correction_frame_by_frame():
+    # the real-time mode's corrector against apply_offsets over a whole trial: motion, a pulled ankle
+    # (frames undefined), missing joints (NaN) and a 120-degree jump in one frame (a step not followed)
+    import json
+    _, K_static = static_trial()
+    off = estimate_offsets(K_static, np.where(EQUIVALENT[:, None], A0, np.nan))
+    t = np.linspace(0.0, 1.0, 120)
+    A, K = moving(70 * np.sin(np.pi * t) ** 2, -90 * np.sin(np.pi * t), 120 * np.sin(np.pi * t) ** 2)
+    K[10:15, J["AnkleRight"]] += [0.0, -0.1, 0.2]
+    K[30:33, J["ElbowRight"]] = np.nan
+    K[60, ARM] = _rotate(K[60:61], ARM, K[60:61, J["ShoulderRight"]], Rotation.from_euler("y", [[120]], degrees=True).as_matrix())[0, ARM]
+    frame_joints = K.copy()
+    frame_joints[40:42, J["KneeRight"]] = np.nan              # built from fewer joints than corrected
+    batch = apply_offsets(K, off, frame_joints)
+    again = offsets_from_dict(json.loads(json.dumps(offsets_to_dict(off))))   # through a stream's record
+    online = OnlineOffsets(again)
+    frames = np.array([online.apply(K[i], frame_joints[i]) for i in range(len(K))])
+    np.testing.assert_allclose(frames, batch, atol=1e-12, rtol=0)
+    assert (np.isnan(frames) == np.isnan(batch)).all() and np.isnan(batch).any()
+    assert not np.allclose(frames, K, equal_nan=True)          # it did correct
+    from dataclasses import fields
+    for f in fields(off):
+        np.testing.assert_array_equal(np.asarray(getattr(again, f.name)), np.asarray(getattr(off, f.name)))
+    with pytest.raises(ValueError, match="shapes"):
+        offsets_from_dict({**offsets_to_dict(off), "offset": [[0.0, 0.0, 0.0]]})
+
+
+def test_cross_is_numpys_to_the_bit():
+    a, b = np.random.default_rng(2).normal(size=(2, 500, 3))
+    np.testing.assert_array_equal(_cross(a, b), np.cross(a, b))
+    np.testing.assert_array_equal(_cross(a[0], b[0]), np.cross(a[0], b[0]))
 
 
 def test_a_swapped_arm_is_detached_from_the_trunk():

@@ -285,6 +285,39 @@ def test_export_a_session_trial_and_replay_it(session_root, tmp_path):
                                atol=1e-9, rtol=0)
 
 
+def test_a_raw_stream_is_corrected_online_as_the_pipeline_corrects_it(session_root, tmp_path):
+    s = read_session(session_root)
+    run = SessionRun(s)
+    trial = s.trials[1]
+    corrected = export_trial_mcap(run, trial, tmp_path / "c.mcap")
+    raw = export_trial_mcap(run, trial, tmp_path / "r.mcap", corrected=False)
+    assert open_skeleton_mcap(corrected).joint_offsets == {}
+    h = open_skeleton_mcap(raw)
+    assert set(h.joint_offsets) == set(run.alignment.offsets) and "calibration in this record" in h.source
+    k = h.sensors[0]
+    np.testing.assert_array_equal(np.array([m.joints for m in iter_skeleton_messages(raw) if m.sensor == k]),
+                                  run.recs(trial)[k].joints)            # the frames as the sensor gave them
+    a, b = replay_mcap(corrected), replay_mcap(raw)
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_allclose(b.joints, a.joints, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(b.sd, a.sd, atol=1e-9, rtol=0)
+    # and the correction matters: the same raw frames fused without it are centimetres away
+    from fusekin.realtime import OnlineFuser
+    plain = replay(iter_skeleton_messages(raw, h), OnlineFuser(h.sensors, h.poses, h.bone_lengths))
+    assert np.abs(plain.joints - a.joints).max() > 0.01
+
+
+def test_malformed_joint_offsets_are_a_format_error(tmp_path):
+    p = tmp_path / "s.mcap"
+    (_, t, z, st, R, tc), = make_streams(duration=0.2)[:1]
+    write_skeleton_mcap(p, [SensorStream("k0", t, t, z, st)], {"k0": (R, tc)}, joint_offsets={"k0": {"offset": [1]}})
+    with pytest.raises(FormatError, match="malformed joint_offsets"):
+        replay_mcap(p)
+    write_skeleton_mcap(p, [SensorStream("k0", t, t, z, st)], {"k0": (R, tc)}, joint_offsets={"k9": {}})
+    with pytest.raises(FormatError, match="joint_offsets must map sensors"):
+        open_skeleton_mcap(p)
+
+
 def test_cli_export_and_replay(session_root, tmp_path, capsys):
     s = read_session(session_root)
     trial = s.trials[0].id

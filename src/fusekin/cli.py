@@ -173,6 +173,7 @@ def _cmd_replay(args) -> int:
     print(f"{args.out}: {s['outputs']} outputs from {s['frames']} frames; per frame median {s['median_us']:.0f} us, "
           f"p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us; {s['realtime_factor']:.0f}x faster than real "
           f"time; {int(res.fuser.gated.sum())} measurements gated"
+          + (f"; joint offsets removed online for {', '.join(res.fuser.correct)}" if res.fuser.correct else "")
           + (f"; fell behind the {args.speed:g}x schedule by up to {1000 * s['behind_s']:.1f} ms"
              if args.speed is not None else ""))
     return 0
@@ -260,8 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--trial", required=True, help="trial id, or 'all' (then --out is a folder)")
     sp.add_argument("--out", required=True, help="output .mcap file (a folder with --trial all)")
     sp.add_argument("--raw", action="store_true",
-                    help="the joints as reported (default: with the session's joint-offset calibration "
-                         "removed, as the offline pipeline fuses them)")
+                    help="the joints as the sensors reported them, with the session's joint-offset "
+                         "calibration in the stream's record for the online fuser to remove frame by frame "
+                         "(default: the joints written already corrected)")
     sp.set_defaults(func=_cmd_export_mcap)
 
     sp = sub.add_parser(

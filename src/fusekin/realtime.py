@@ -8,6 +8,11 @@ first frame that initialises the filter; a tick at time tau is emitted when the 
 tau arrives (frames stamped at tau itself are applied before it, as offline), or by :meth:`flush` at the
 end of the stream.
 
+Where the stream's frames still carry the SDK's systematic joint offsets, the fuser removes the
+session's joint-offset calibration frame by frame first (:class:`fusekin.fusion.bias.OnlineOffsets`,
+equal to the offline correction to rounding), so a raw live stream is fused as the offline pipeline
+fuses a session.
+
 Latency is measured per frame (wall time of the filter's work for that frame, including the ticks it
 releases), and a replay can be paced in real time (``speed=1``) or run as fast as possible.
 """
@@ -51,6 +56,9 @@ class OnlineFuser:
         Default: the models under ``models/``.
     rate_hz : float
         Output rate.
+    offsets : dict, optional
+        ``sensor -> fusekin.fusion.bias.JointOffsets``: calibrations to remove from that sensor's frames
+        (built from its Tracked and Inferred joints) before the filter sees them.
 
     Notes
     -----
@@ -59,10 +67,13 @@ class OnlineFuser:
     """
 
     def __init__(self, sensors, poses: dict, bone_lengths=None, params: FusionParams | None = None,
-                 rate_hz: float = 30.0):
+                 rate_hz: float = 30.0, offsets: dict | None = None):
+        from fusekin.fusion.bias import OnlineOffsets
+
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         self.sensors = tuple(sensors)
+        self.correct = {s: OnlineOffsets(o) for s, o in (offsets or {}).items()}
         self.index = {s: i for i, s in enumerate(self.sensors)}
         self.model = make_model([poses[s] for s in self.sensors], bone_lengths, params, track_lag=False)
         self.period = 1.0 / rate_hz
@@ -102,13 +113,16 @@ class OnlineFuser:
             TrackingState.
         """
         s = self.index[sensor]
+        joints = np.asarray(joints, float)
+        if sensor in self.correct:
+            state = np.asarray(state)
+            joints = self.correct[sensor].apply(joints, np.where((state == 0)[:, None], np.nan, joints))
         out = []
         if self.t0 is not None:
             while self._next_tick() < t:
                 out.append(self._tick())
         before = self.state
-        self.state, info = step(self.state, Measurement(float(t), s, np.asarray(joints, float),
-                                                        np.asarray(state)), self.model)
+        self.state, info = step(self.state, Measurement(float(t), s, joints, np.asarray(state)), self.model)
         self.frames[s] += 1
         if before is None and self.state is not None:
             self.t0, self.k = float(self.state.t), 0
@@ -210,11 +224,23 @@ def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None) -
 def replay_mcap(path, speed: float | None = None, params: FusionParams | None = None,
                 rate_hz: float = 30.0) -> ReplayResult:
     """Replay a fusekin skeleton MCAP file (:mod:`fusekin.io.mcap`) through an :class:`OnlineFuser`
-    built from its calibration record."""
-    from fusekin.io.mcap import iter_skeleton_messages, open_skeleton_mcap
+    built from its calibration record (poses, bone lengths, and any joint offsets still to remove).
+
+    Raises
+    ------
+    FormatError
+        A damaged file or message, or joint offsets that do not parse.
+    """
+    from fusekin.errors import FormatError
+    from fusekin.fusion.bias import offsets_from_dict
+    from fusekin.io.mcap import CALIBRATION_RECORD, iter_skeleton_messages, open_skeleton_mcap
 
     header = open_skeleton_mcap(path)
-    fuser = OnlineFuser(header.sensors, header.poses, header.bone_lengths, params, rate_hz)
+    try:
+        offsets = {s: offsets_from_dict(d) for s, d in header.joint_offsets.items()}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{CALIBRATION_RECORD}: malformed joint_offsets ({exc})") from None
+    fuser = OnlineFuser(header.sensors, header.poses, header.bone_lengths, params, rate_hz, offsets)
     return replay(iter_skeleton_messages(path, header), fuser, speed)
 
 
@@ -229,10 +255,9 @@ def export_trial_mcap(run, trial, path, corrected: bool = True):
     trial : fusekin.io.session.Trial
     path : str or Path
     corrected : bool
-        Write the joints with the session's joint-offset calibration removed (what the offline pipeline
-        fuses, so that a replay reproduces it; the default), or as the sensors reported them. The
-        calibration's segment frames are carried along each trial (:mod:`fusekin.fusion.bias`), which an
-        online fuser does not do yet: a live stream would come uncorrected.
+        Write the joints with the session's joint-offset calibration removed (the default: what the
+        offline pipeline fuses), or as the sensors reported them, with the calibration in the stream's
+        record so that the online fuser removes it frame by frame (as it would for a live stream).
 
     Returns
     -------
@@ -256,8 +281,13 @@ def export_trial_mcap(run, trial, path, corrected: bool = True):
         streams.append(SensorStream(k, al.clocks[(trial.id, k)].to_reference(rec.t), rec.t, rec.joints, rec.state))
     if not streams:
         raise AlignmentError(f"trial {trial.id}: no aligned Kinect recording to export")
+    from fusekin.fusion.bias import offsets_to_dict
+
     poses = {s.name: (al.poses[s.name].R, al.poses[s.name].t) for s in streams}
+    offsets = {} if corrected else {s.name: offsets_to_dict(al.offsets[s.name]) for s in streams
+                                    if s.name in al.offsets and al.offsets[s.name].calibrated.any()}
     return write_skeleton_mcap(path, streams, poses, run.bone_lengths, space=al.frame,
                                source=f"session {session.subject}, trial {trial.id}; joints "
                                       + ("with the joint-offset calibration removed" if corrected
-                                         else "as reported"))
+                                         else "as reported" + (", calibration in this record" if offsets else "")),
+                               joint_offsets=offsets)

@@ -125,15 +125,37 @@ def _axes(model: dict) -> tuple[np.ndarray, np.ndarray]:
     return bottom, top
 
 
+_NEXT, _PREV = [1, 2, 0], [2, 0, 1]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` for (..., 3) arrays, the same products in the same order, without its per-call
+    overhead (about 15 us on the few vectors of one frame, where the online corrector calls it)."""
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+
+
 def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (Rodrigues), shapes (..., 3)
     -> (..., 3, 3); ill-conditioned toward antiparallel directions (the caller keeps a . b > 0)."""
-    v = np.cross(a, b)
+    v = _cross(a, b)
     c = np.sum(a * b, axis=-1)
     K = np.zeros(v.shape + (3,))
     K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
     K = K - np.swapaxes(K, -1, -2)
     return np.eye(3) + K + (K @ K) / (1.0 + c)[..., None, None]
+
+
+def _turns(prev: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The transport's step from axis ``prev`` to axis ``z`` (unit, (..., 3)): the smallest rotation
+    between them, or none for a step of more than 90 degrees (a glitch, not followed)."""
+    return np.where((np.sum(prev * z, axis=-1) > 0.0)[..., None, None], _swing(prev, z), np.eye(3))
+
+
+def _frame_on(z: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """R = [eta zeta xi] from the axis ``z`` and a carried ``xi``, re-orthogonalised (steps not followed
+    leave xi slightly off the plane normal to zeta); eta = zeta x xi."""
+    xi = _unit(xi - z * np.sum(xi * z, axis=-1, keepdims=True))
+    return np.stack([_cross(z, xi), z, xi], axis=-1)
 
 
 def length_tolerance() -> float:
@@ -302,12 +324,7 @@ def transported_frames(joints: np.ndarray, start: np.ndarray, model: dict | None
             continue
         zv = z[ok]
         prev = np.concatenate([start[s][None, :, 1], zv[:-1]])
-        c = np.sum(prev * zv, axis=-1)
-        turn = np.where((c > 0.0)[:, None, None], _swing(prev, zv), np.eye(3))
-        xi = (_prefix_products(turn) @ start[s][:, 2])
-        # re-orthogonalised: steps not followed leave xi slightly off the plane normal to zeta
-        xi = _unit(xi - zv * np.sum(xi * zv, axis=-1, keepdims=True))
-        out[ok, s] = np.stack([np.cross(zv, xi), zv, xi], axis=-1)          # eta = zeta x xi
+        out[ok, s] = _frame_on(zv, _prefix_products(_turns(prev, zv)) @ start[s][:, 2])
     return out
 
 
@@ -382,6 +399,103 @@ def apply_offsets(joints: np.ndarray, offsets: JointOffsets, frame_joints: np.nd
     shift = (np.where(good[..., None, None], R, 0.0) @ offsets.offset[None, :, :, None])[..., 0]
     use = offsets.calibrated[None, :] & good
     return joints - np.where(use[..., None], shift, 0.0)
+
+
+class OnlineOffsets:
+    """:func:`apply_offsets` one frame at a time, for the online fuser (:mod:`fusekin.realtime`).
+
+    Carries each segment's transported frame from frame to frame (the discrete parallel transport of
+    :func:`transported_frames`: per segment the product of the per-step swings, applied to the static
+    frame) instead of over a whole trial at once; the same rules for undefined, non-rigid and
+    more-than-90-degree steps. Agrees with :func:`apply_offsets` over a trial to rounding (its prefix
+    products associate differently).
+
+    Parameters
+    ----------
+    offsets : JointOffsets
+    model : dict, optional
+        Body model.
+    """
+
+    def __init__(self, offsets: JointOffsets, model: dict | None = None):
+        model = body_model() if model is None else model
+        self.offsets = offsets
+        self.bottom, self.top = _axes(model)
+        S = len(self.bottom)
+        self.start = np.asarray(offsets.start, dtype=float)
+        self.usable = np.isfinite(self.start).all(axis=(-2, -1))               # (S,)
+        self.M = np.broadcast_to(np.eye(3), (S, 3, 3)).copy()                  # swings so far
+        self.prev = np.where(self.usable[:, None], self.start[:, :, 1], np.nan)  # last defined axis
+        self.seg = np.maximum(offsets.segment, 0)
+
+    def apply(self, joints, frame_joints=None) -> np.ndarray:
+        """Correct one frame.
+
+        Parameters
+        ----------
+        joints : array_like, shape (25, 3)
+            The frame's Kinect joints, metres, in the sensor's space.
+        frame_joints : array_like, shape (25, 3), optional
+            The joints to build the segment frames from, NaN where not to be trusted (default
+            ``joints``; the pipeline passes the Tracked and Inferred ones).
+
+        Returns
+        -------
+        ndarray, shape (25, 3)
+        """
+        joints = np.asarray(joints, dtype=float)
+        off = self.offsets
+        if not off.calibrated.any():
+            return joints.copy()
+        fj = joints if frame_joints is None else np.asarray(frame_joints, dtype=float)
+        axis = fj[self.top] - fj[self.bottom]
+        z = _unit(axis)                                                        # (S, 3)
+        with np.errstate(invalid="ignore"):
+            rigid = np.abs(np.linalg.norm(axis, axis=-1) / off.lengths - 1.0) <= off.length_tol
+        defined = np.isfinite(z).all(axis=-1) & rigid & self.usable
+        R = np.full((len(z), 3, 3), np.nan)
+        if defined.any():
+            d = np.flatnonzero(defined)
+            zv = z[d]
+            self.M[d] = _turns(self.prev[d], zv) @ self.M[d]
+            self.prev[d] = zv
+            R[d] = _frame_on(zv, (self.M[d] @ self.start[d][:, :, 2:3])[..., 0])
+        Rj = R[self.seg]                                                       # (25, 3, 3)
+        good = np.isfinite(Rj).all(axis=(-2, -1))
+        shift = (np.where(good[:, None, None], Rj, 0.0) @ off.offset[:, :, None])[..., 0]
+        use = off.calibrated & good
+        return joints - np.where(use[:, None], shift, 0.0)
+
+
+def _plain(a):
+    a = np.asarray(a, dtype=float)
+    return [_plain(x) for x in a] if a.ndim else (float(a) if np.isfinite(a) else None)
+
+
+def offsets_to_dict(off: JointOffsets) -> dict:
+    """A :class:`JointOffsets` as plain JSON-able lists (NaN as None), for a stream's calibration record."""
+    return {"offset": _plain(off.offset), "calibrated": [bool(v) for v in off.calibrated],
+            "segment": [int(v) for v in off.segment], "frames": [int(v) for v in off.frames],
+            "start": _plain(off.start), "lengths": _plain(off.lengths), "length_tol": float(off.length_tol)}
+
+
+def offsets_from_dict(d: dict) -> JointOffsets:
+    """The inverse of :func:`offsets_to_dict`; raises KeyError/ValueError/TypeError on a malformed dict."""
+    def arr(x, dtype=float):
+        return np.array(x if dtype is not float else _nan_lists(x), dtype=dtype)
+    off = JointOffsets(arr(d["offset"]), arr(d["calibrated"], bool), arr(d["segment"], int), arr(d["frames"], int),
+                       arr(d["start"]), arr(d["lengths"]), float(d["length_tol"]))
+    n = len(kinect_model().joints)
+    if off.offset.shape != (n, 3) or off.calibrated.shape != (n,) or off.segment.shape != (n,) \
+            or off.start.ndim != 3 or off.start.shape[1:] != (3, 3) or off.lengths.shape != off.start.shape[:1]:
+        raise ValueError("joint offsets of the wrong shapes")
+    return off
+
+
+def _nan_lists(x):
+    if isinstance(x, list):
+        return [_nan_lists(v) for v in x]
+    return np.nan if x is None else x
 
 
 def fit_pose(static_joints: np.ndarray, static_target: np.ndarray, trials, R0: np.ndarray, t0: np.ndarray,

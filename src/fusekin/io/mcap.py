@@ -12,7 +12,9 @@ writes and reads it. fusekin's layout (an extension of FORMATS.md, documented in
   ``time_origin_s``; ``publish_time`` is the same; ``sequence`` counts the channel's frames;
 * one metadata record ``fusekin.calibration`` with the keys ``version`` (``"1"``) and ``json``: the
   sensors' poses (``p_lab = R @ p_cam + t``), the static-trial bone lengths (or null), the space the
-  poses lead to (``"lab"`` or a sensor's camera space), ``time_origin_s`` and the source.
+  poses lead to (``"lab"`` or a sensor's camera space), ``time_origin_s``, the source, and optionally
+  ``joint_offsets``: per sensor the joint-offset calibration still to be removed from its frames
+  (:func:`fusekin.fusion.bias.offsets_to_dict`; absent when the frames are already corrected).
 
 JSON keeps the files readable by any MCAP tool (Foxglove shows them as they are); a frame is about
 1.3 kB before the chunk compression (zstd).
@@ -103,6 +105,8 @@ class SkeletonFile:
         Free text: where the stream came from.
     n_messages : int
         Skeleton messages in the file (from its summary; -1 if it has none).
+    joint_offsets : dict
+        ``sensor -> dict`` of the calibration record's ``joint_offsets`` (plain lists; empty if none).
     """
 
     path: Path
@@ -113,6 +117,7 @@ class SkeletonFile:
     time_origin_s: float
     source: str
     n_messages: int
+    joint_offsets: dict
 
 
 def _frame_json(device_time: float, joints: np.ndarray, state: np.ndarray) -> bytes:
@@ -122,7 +127,7 @@ def _frame_json(device_time: float, joints: np.ndarray, state: np.ndarray) -> by
 
 
 def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: str = "lab",
-                        source: str = "") -> Path:
+                        source: str = "", joint_offsets: dict | None = None) -> Path:
     """Write Kinect streams as one MCAP file (the layout of the module docstring), atomically.
 
     Parameters
@@ -136,6 +141,9 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
         ``"lab"`` or ``"<sensor> camera"``.
     source : str
         Written into the calibration record.
+    joint_offsets : dict, optional
+        ``sensor -> dict`` (JSON-able, :func:`fusekin.fusion.bias.offsets_to_dict`) of calibrations the
+        reader should still apply to the frames.
 
     Returns
     -------
@@ -170,6 +178,8 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
         "bone_lengths_m": None if bone_lengths is None else
         [None if not math.isfinite(v) else v for v in np.asarray(bone_lengths, float).tolist()],
     }
+    if joint_offsets:
+        cal["joint_offsets"] = joint_offsets
     # messages of all channels in log-time order (stable: at equal times the stream order), as a
     # recorder would have written them
     chan = np.concatenate([np.full(len(t), i) for i, t in enumerate(times)]) if times else np.zeros(0, int)
@@ -283,8 +293,11 @@ def open_skeleton_mcap(path) -> SkeletonFile:
                     if ch.topic.startswith(TOPIC_PREFIX))
     else:
         sensors = list(poses)
+    offsets = cal.get("joint_offsets") or {}
+    if not isinstance(offsets, dict) or not set(offsets) <= set(poses):
+        raise FormatError(path, f"{CALIBRATION_RECORD}: joint_offsets must map sensors with a pose to their calibration")
     return SkeletonFile(path, tuple(sensors), poses, bone_lengths, str(cal.get("space", "lab")), origin,
-                        str(cal.get("source", "")), n)
+                        str(cal.get("source", "")), n, offsets)
 
 
 def _decode(path, i, topic, data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
