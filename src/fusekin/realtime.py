@@ -27,6 +27,7 @@ import numpy as np
 
 from fusekin.fusion.engine import FLAG_PREDICTED
 from fusekin.fusion.ukf import FusionParams, Measurement, Tick, make_model, step
+from fusekin.recording import NOT_TRACKED
 
 
 class FusedFrame(NamedTuple):
@@ -63,7 +64,8 @@ class OnlineFuser:
     Notes
     -----
     ``push`` accepts frames in arrival order; one older than the filter's state is applied at the
-    state's time (``step``'s ``late`` rule) and counted in ``late``.
+    state's time (``step``'s ``late`` rule) and counted in ``late``. Counters: ``frames`` (S,) frames
+    pushed per sensor, ``gated`` (S, 25) measurements the chi-square gate rejected, ``late``.
     """
 
     def __init__(self, sensors, poses: dict, bone_lengths=None, params: FusionParams | None = None,
@@ -116,7 +118,7 @@ class OnlineFuser:
         joints = np.asarray(joints, float)
         if sensor in self.correct:
             state = np.asarray(state)
-            joints = self.correct[sensor].apply(joints, np.where((state == 0)[:, None], np.nan, joints))
+            joints = self.correct[sensor].apply(joints, np.where((state == NOT_TRACKED)[:, None], np.nan, joints))
         out = []
         if self.t0 is not None:
             while self._next_tick() < t:
