@@ -171,7 +171,8 @@ def test_online_correction_is_the_trial_correction_frame_by_frame():
     A, K = moving(70 * np.sin(np.pi * t) ** 2, -90 * np.sin(np.pi * t), 120 * np.sin(np.pi * t) ** 2)
     K[10:15, J["AnkleRight"]] += [0.0, -0.1, 0.2]
     K[30:33, J["ElbowRight"]] = np.nan
-    K[60, ARM] = _rotate(K[60:61], ARM, K[60:61, J["ShoulderRight"]], Rotation.from_euler("y", [[120]], degrees=True).as_matrix())[0, ARM]
+    jump = Rotation.from_euler("y", [[120]], degrees=True).as_matrix()
+    K[60, ARM] = _rotate(K[60:61], ARM, K[60:61, J["ShoulderRight"]], jump)[0, ARM]
     frame_joints = K.copy()
     frame_joints[40:42, J["KneeRight"]] = np.nan              # built from fewer joints than corrected
     batch = apply_offsets(K, off, frame_joints)

@@ -25,20 +25,20 @@ from fusekin.io.session import read_session
 from fusekin.pipeline import SessionRun
 from fusekin.realtime import OnlineFuser, export_trial_mcap, replay, replay_mcap
 from fusekin.simulate.cohort import simulate_cohort
-from test_ukf import POSES, bone_lengths, make_streams
+from test_ukf import bone_lengths, make_streams
 
 
 def synthetic_mcap(path, duration=2.0, seed=0, nan_joint=None):
     streams = make_streams(duration=duration, seed=seed)
     sensors = []
-    for name, t, z, st, R, tc in streams:
+    for name, t, z, state, R, tc in streams:
         z = z.copy()
-        st = st.copy()
+        state = state.copy()
         if nan_joint is not None:
             z[5:9, nan_joint] = np.nan
-            st[5:9, nan_joint] = 0
-        st[10:12, 3] = 1                                   # a few Inferred samples
-        sensors.append(SensorStream(name, t + 100.25, t * 1.0001 + 7.0, z, st))
+            state[5:9, nan_joint] = 0
+        state[10:12, 3] = 1                                # a few Inferred samples
+        sensors.append(SensorStream(name, t + 100.25, t * 1.0001 + 7.0, z, state))
     poses = {s[0]: (s[4], s[5]) for s in streams}
     write_skeleton_mcap(path, sensors, poses, bone_lengths(), source="synthetic")
     return sensors, poses
@@ -97,13 +97,13 @@ def test_mcap_messages_are_json_with_a_json_schema_any_tool_can_read(tmp_path):
 
 
 def test_writer_refuses_bad_streams(tmp_path):
-    (_, t, z, st, R, tc), = make_streams(duration=0.5)[:1]
+    (_, t, z, state, R, tc), = make_streams(duration=0.5)[:1]
     with pytest.raises(ValueError, match="no pose"):
-        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t, t, z, st)], {})
+        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t, t, z, state)], {})
     with pytest.raises(ValueError, match="non-decreasing"):
-        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t[::-1], t, z, st)], {"k0": (R, tc)})
+        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t[::-1], t, z, state)], {"k0": (R, tc)})
     with pytest.raises(ValueError, match="25, 3"):
-        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t, t, z[:, :3], st)], {"k0": (R, tc)})
+        write_skeleton_mcap(tmp_path / "a.mcap", [SensorStream("k0", t, t, z[:, :3], state)], {"k0": (R, tc)})
     assert not (tmp_path / "a.mcap").exists()
 
 
@@ -146,15 +146,16 @@ def test_bad_files_raise_format_error_naming_the_file_and_leave_it_unchanged(tmp
     with pytest.raises(FormatError, match=r"message 0 on /kinect/k0/skeleton.*25 joints"):
         list(iter_skeleton_messages(tmp_path / "bad2.mcap"))
 
-    for cal, why in [({"space": "lab", "time_origin_s": 0.0, "sensors": {"k0": {"R": [[1, 0], [0, 1]], "t": [0, 0, 0]}}},
-                      "finite 3x3"),
+    flat_pose = {"k0": {"R": [[1, 0], [0, 1]], "t": [0, 0, 0]}}
+    for cal, why in [({"space": "lab", "time_origin_s": 0.0, "sensors": flat_pose}, "finite 3x3"),
                      ({"space": "lab", "sensors": {}}, "missing or malformed"),
                      ("not json", "bad JSON")]:
         p = tmp_path / "badcal.mcap"
         with open(p, "wb") as fh:
             w = Writer(fh)
             w.start()
-            w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": cal if isinstance(cal, str) else json.dumps(cal)})
+            text = cal if isinstance(cal, str) else json.dumps(cal)
+            w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": text})
             w.finish()
         with pytest.raises(FormatError, match=why):
             open_skeleton_mcap(p)
@@ -192,7 +193,7 @@ def test_inspect_and_read_know_mcap_streams(tmp_path, capsys):
     assert sniff_format(p) == "mcap"
     s = summarize_path(p)
     assert s["kind"] == "file" and s["sensors"] == ["k0", "k1"]
-    assert [st["frames"] for st in s["streams"]] == [len(x.t) for x in sensors]
+    assert [x["frames"] for x in s["streams"]] == [len(x.t) for x in sensors]
     assert s["streams"][0]["clock_start_s"] == pytest.approx(sensors[0].device_time_s[0])   # the sensor's clock
     assert s["streams"][0]["states"]["head"]["inferred"] > 0                               # the Inferred samples
     assert main(["inspect", str(p)]) == 0
@@ -200,8 +201,8 @@ def test_inspect_and_read_know_mcap_streams(tmp_path, capsys):
     with pytest.raises(FormatError, match="holds 2 sensors"):
         read(p)
     one = tmp_path / "one.mcap"
-    (_, t, z, st, R, tc), = make_streams(duration=0.5)[:1]
-    write_skeleton_mcap(one, [SensorStream("k0", t, t + 3.0, z, st)], {"k0": (R, tc)})
+    (_, t, z, state, R, tc), = make_streams(duration=0.5)[:1]
+    write_skeleton_mcap(one, [SensorStream("k0", t, t + 3.0, z, state)], {"k0": (R, tc)})
     rec = read(one)
     np.testing.assert_array_equal(rec.joints, z)
     np.testing.assert_array_equal(rec.t, t + 3.0)
@@ -309,11 +310,11 @@ def test_a_raw_stream_is_corrected_online_as_the_pipeline_corrects_it(session_ro
 
 def test_malformed_joint_offsets_are_a_format_error(tmp_path):
     p = tmp_path / "s.mcap"
-    (_, t, z, st, R, tc), = make_streams(duration=0.2)[:1]
-    write_skeleton_mcap(p, [SensorStream("k0", t, t, z, st)], {"k0": (R, tc)}, joint_offsets={"k0": {"offset": [1]}})
+    (_, t, z, state, R, tc), = make_streams(duration=0.2)[:1]
+    write_skeleton_mcap(p, [SensorStream("k0", t, t, z, state)], {"k0": (R, tc)}, joint_offsets={"k0": {"offset": [1]}})
     with pytest.raises(FormatError, match="malformed joint_offsets"):
         replay_mcap(p)
-    write_skeleton_mcap(p, [SensorStream("k0", t, t, z, st)], {"k0": (R, tc)}, joint_offsets={"k9": {}})
+    write_skeleton_mcap(p, [SensorStream("k0", t, t, z, state)], {"k0": (R, tc)}, joint_offsets={"k9": {}})
     with pytest.raises(FormatError, match="joint_offsets must map sensors"):
         open_skeleton_mcap(p)
 

@@ -443,8 +443,8 @@ def detect_movement(signal, fs: float, **overrides) -> tuple[int, int]:
     ``min_active_s`` (shorter runs are noise; the pause at a reversal, e.g. full knee flexion, lies
     inside), each end then moved outward, with hysteresis, to the nearest frame whose speed is below
     ``hysteresis * threshold`` (where the motion actually begins or ends: a threshold high enough to
-    ignore noise is crossed some way into the movement). This rule is an assumption (a common kinematic onset criterion), not the
-    study's; its parameters are in ``[movement_detection]`` of preprocess.toml.
+    ignore noise is crossed some way into the movement). This rule is an assumption (a common kinematic
+    onset criterion), not the study's; its parameters are in ``[movement_detection]`` of preprocess.toml.
 
     Parameters
     ----------

@@ -25,8 +25,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fusekin.errors import FormatError
+from fusekin.fusion.bias import OnlineOffsets, offsets_from_dict, offsets_to_dict
 from fusekin.fusion.engine import FLAG_PREDICTED
 from fusekin.fusion.ukf import FusionParams, Measurement, Tick, make_model, step
+from fusekin.io.mcap import (CALIBRATION_RECORD, SensorStream, iter_skeleton_messages, open_skeleton_mcap,
+                             write_skeleton_mcap)
 from fusekin.recording import NOT_TRACKED
 
 
@@ -70,8 +74,6 @@ class OnlineFuser:
 
     def __init__(self, sensors, poses: dict, bone_lengths=None, params: FusionParams | None = None,
                  rate_hz: float = 30.0, offsets: dict | None = None):
-        from fusekin.fusion.bias import OnlineOffsets
-
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         self.sensors = tuple(sensors)
@@ -233,10 +235,6 @@ def replay_mcap(path, speed: float | None = None, params: FusionParams | None = 
     FormatError
         A damaged file or message, or joint offsets that do not parse.
     """
-    from fusekin.errors import FormatError
-    from fusekin.fusion.bias import offsets_from_dict
-    from fusekin.io.mcap import CALIBRATION_RECORD, iter_skeleton_messages, open_skeleton_mcap
-
     header = open_skeleton_mcap(path)
     try:
         offsets = {s: offsets_from_dict(d) for s, d in header.joint_offsets.items()}
@@ -271,7 +269,6 @@ def export_trial_mcap(run, trial, path, corrected: bool = True):
         When the trial has no aligned Kinect.
     """
     from fusekin.align import AlignmentError
-    from fusekin.io.mcap import SensorStream, write_skeleton_mcap
 
     session, al = run.session, run.alignment
     recs = run.recs(trial)
@@ -283,8 +280,6 @@ def export_trial_mcap(run, trial, path, corrected: bool = True):
         streams.append(SensorStream(k, al.clocks[(trial.id, k)].to_reference(rec.t), rec.t, rec.joints, rec.state))
     if not streams:
         raise AlignmentError(f"trial {trial.id}: no aligned Kinect recording to export")
-    from fusekin.fusion.bias import offsets_to_dict
-
     poses = {s.name: (al.poses[s.name].R, al.poses[s.name].t) for s in streams}
     offsets = {} if corrected else {s.name: offsets_to_dict(al.offsets[s.name]) for s in streams
                                     if s.name in al.offsets and al.offsets[s.name].calibrated.any()}

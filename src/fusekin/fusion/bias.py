@@ -467,35 +467,24 @@ class OnlineOffsets:
         return joints - np.where(use[:, None], shift, 0.0)
 
 
-def _plain(a):
-    a = np.asarray(a, dtype=float)
-    return [_plain(x) for x in a] if a.ndim else (float(a) if np.isfinite(a) else None)
-
-
 def offsets_to_dict(off: JointOffsets) -> dict:
-    """A :class:`JointOffsets` as plain JSON-able lists (NaN as None), for a stream's calibration record."""
-    return {"offset": _plain(off.offset), "calibrated": [bool(v) for v in off.calibrated],
-            "segment": [int(v) for v in off.segment], "frames": [int(v) for v in off.frames],
-            "start": _plain(off.start), "lengths": _plain(off.lengths), "length_tol": float(off.length_tol)}
+    """A :class:`JointOffsets` as nested lists (NaN kept), for a stream's calibration record."""
+    return {"offset": off.offset.tolist(), "calibrated": off.calibrated.tolist(), "segment": off.segment.tolist(),
+            "frames": off.frames.tolist(), "start": np.asarray(off.start).tolist(),
+            "lengths": np.asarray(off.lengths).tolist(), "length_tol": float(off.length_tol)}
 
 
 def offsets_from_dict(d: dict) -> JointOffsets:
-    """The inverse of :func:`offsets_to_dict`; raises KeyError/ValueError/TypeError on a malformed dict."""
-    def arr(x, dtype=float):
-        return np.array(x if dtype is not float else _nan_lists(x), dtype=dtype)
-    off = JointOffsets(arr(d["offset"]), arr(d["calibrated"], bool), arr(d["segment"], int), arr(d["frames"], int),
-                       arr(d["start"]), arr(d["lengths"]), float(d["length_tol"]))
+    """The inverse of :func:`offsets_to_dict` (None read as NaN); raises KeyError/ValueError/TypeError on a
+    malformed dict."""
+    off = JointOffsets(np.array(d["offset"], float), np.array(d["calibrated"], bool), np.array(d["segment"], int),
+                       np.array(d["frames"], int), np.array(d["start"], float), np.array(d["lengths"], float),
+                       float(d["length_tol"]))
     n = len(kinect_model().joints)
     if off.offset.shape != (n, 3) or off.calibrated.shape != (n,) or off.segment.shape != (n,) \
             or off.start.ndim != 3 or off.start.shape[1:] != (3, 3) or off.lengths.shape != off.start.shape[:1]:
         raise ValueError("joint offsets of the wrong shapes")
     return off
-
-
-def _nan_lists(x):
-    if isinstance(x, list):
-        return [_nan_lists(v) for v in x]
-    return np.nan if x is None else x
 
 
 def fit_pose(static_joints: np.ndarray, static_target: np.ndarray, trials, R0: np.ndarray, t0: np.ndarray,

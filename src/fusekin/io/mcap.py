@@ -120,10 +120,21 @@ class SkeletonFile:
     joint_offsets: dict
 
 
+def _nulls(x):
+    """Nested lists and dicts with every non-finite float as None: JSON has no NaN (readers turn null
+    back into NaN with ``np.array(..., float)``)."""
+    if isinstance(x, dict):
+        return {k: _nulls(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nulls(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def _frame_json(device_time: float, joints: np.ndarray, state: np.ndarray) -> bytes:
-    coords = [[None if not math.isfinite(v) else v for v in row] for row in joints.tolist()]
-    return json.dumps({"device_time_s": device_time, "joints": coords, "state": state.tolist()},
-                      separators=(",", ":")).encode()
+    return json.dumps({"device_time_s": device_time, "joints": _nulls(joints.tolist()), "state": state.tolist()},
+                      separators=(",", ":"), allow_nan=False).encode()
 
 
 def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: str = "lab",
@@ -142,8 +153,8 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
     source : str
         Written into the calibration record.
     joint_offsets : dict, optional
-        ``sensor -> dict`` (JSON-able, :func:`fusekin.fusion.bias.offsets_to_dict`) of calibrations the
-        reader should still apply to the frames.
+        ``sensor -> dict`` of nested lists (:func:`fusekin.fusion.bias.offsets_to_dict`; NaN written as
+        null) of calibrations the reader should still apply to the frames.
 
     Returns
     -------
@@ -175,8 +186,7 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
         "space": space, "time_origin_s": origin, "source": source,
         "sensors": {s.name: {"R": np.asarray(poses[s.name][0], float).tolist(),
                              "t": np.asarray(poses[s.name][1], float).tolist()} for s in streams},
-        "bone_lengths_m": None if bone_lengths is None else
-        [None if not math.isfinite(v) else v for v in np.asarray(bone_lengths, float).tolist()],
+        "bone_lengths_m": None if bone_lengths is None else np.asarray(bone_lengths, float).tolist(),
     }
     if joint_offsets:
         cal["joint_offsets"] = joint_offsets
@@ -192,7 +202,7 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
         schema = w.register_schema(SCHEMA_NAME, "jsonschema", json.dumps(SKELETON_SCHEMA).encode())
         ids = [w.register_channel(f"{TOPIC_PREFIX}{s.name}{TOPIC_SUFFIX}", "json", schema, {"sensor": s.name})
                for s in streams]
-        w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": json.dumps(cal)})
+        w.add_metadata(CALIBRATION_RECORD, {"version": "1", "json": json.dumps(_nulls(cal), allow_nan=False)})
         for k in order.tolist():
             s, r = streams[chan[k]], int(row[k])
             w.add_message(ids[chan[k]], int(log_ns[k]), _frame_json(float(s.device_time_s[r]),
@@ -266,7 +276,7 @@ def open_skeleton_mcap(path) -> SkeletonFile:
     try:
         sensors_cal = dict(cal["sensors"])
         bl = cal.get("bone_lengths_m")
-        bone_lengths = None if bl is None else np.array([np.nan if v is None else v for v in bl], float)
+        bone_lengths = None if bl is None else np.array(bl, float)
         origin = float(cal["time_origin_s"])
         raw_poses = {name: (np.asarray(p["R"], float), np.asarray(p["t"], float)) for name, p in sensors_cal.items()}
     except (KeyError, TypeError, ValueError) as exc:
@@ -295,7 +305,8 @@ def open_skeleton_mcap(path) -> SkeletonFile:
         sensors = list(poses)
     offsets = cal.get("joint_offsets") or {}
     if not isinstance(offsets, dict) or not set(offsets) <= set(poses):
-        raise FormatError(path, f"{CALIBRATION_RECORD}: joint_offsets must map sensors with a pose to their calibration")
+        raise FormatError(path, f"{CALIBRATION_RECORD}: joint_offsets must map sensors with a pose "
+                                "to their calibration")
     return SkeletonFile(path, tuple(sensors), poses, bone_lengths, str(cal.get("space", "lab")), origin,
                         str(cal.get("source", "")), n, offsets)
 
@@ -303,7 +314,7 @@ def open_skeleton_mcap(path) -> SkeletonFile:
 def _decode(path, i, topic, data: bytes) -> tuple[float, np.ndarray, np.ndarray]:
     try:
         msg = json.loads(data)
-        joints = np.array([[np.nan if v is None else v for v in row] for row in msg["joints"]], float)
+        joints = np.array(msg["joints"], float)
         state = np.asarray(msg["state"])
         t_dev = float(msg["device_time_s"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
