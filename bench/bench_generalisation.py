@@ -60,7 +60,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_accuracy import _jsonable, position_scores, truth_on
+from bench_accuracy import position_scores, truth_on
+from fusekin.compare import jsonable
 from fusekin.io.session import read_session
 from fusekin.models import scenarios_dir
 from fusekin.pipeline import SessionRun
@@ -287,7 +288,7 @@ def main(argv=None) -> int:
     print(f"\n{len(results)} scenarios, {args.subjects} subject(s) x static + {len(args.movements)} movements each, "
           f"one configuration (the repository's model files), {time.perf_counter() - t0:.0f} s")
     if args.out:
-        args.out.write_text(json.dumps(_jsonable(results), indent=1))
+        args.out.write_text(json.dumps(jsonable(results), indent=1))
     return 0
 
 
