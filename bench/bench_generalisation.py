@@ -4,9 +4,10 @@
 
 For every scenario of ``scenarios/stress/`` plus ``default`` and ``wide`` it simulates a small cohort
 into a temporary folder (by default 2 subjects, each the static trial and ``--movements`` once each: see
-:data:`MOVEMENTS`), runs ``ukf``, ``select`` and ``single:SENSOR`` for each Kinect through one
-:class:`fusekin.pipeline.SessionRun` per session, and forms ``mean`` from the two singles
-(:func:`mean_of_singles`). Nothing is tuned per scenario: every run uses the repository's model files.
+:data:`MOVEMENTS`), runs ``ukf``, ``mean`` (the frame-by-frame average of the two
+``single:`` outputs), ``select`` and ``single:SENSOR`` for each Kinect through one
+:class:`fusekin.pipeline.SessionRun` per session. Nothing is tuned per scenario: every run uses the
+repository's model files.
 
 Per scenario, pooled over all samples (3-D error norm against ``truth/<trial>.npz`` ``joints`` on
 each method's 30 Hz grid, within the reference trial, on the samples where every method is finite):
@@ -55,7 +56,6 @@ import json
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -81,17 +81,6 @@ BARS = {"clean": 1.00, "occluded": 0.65, "combinable": 0.80,
 def family() -> list[str]:
     """The scenarios the bench runs: default, wide and every ``scenarios/stress/*.toml``."""
     return ["default", "wide"] + [f"stress/{p.stem}" for p in sorted((scenarios_dir() / "stress").glob("*.toml"))]
-
-
-def mean_of_singles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Frame-by-frame average of two single-sensor outputs (K, 25, 3); where one is NaN, the other.
-
-    TO BE REPLACED by ``SessionRun.combined(trial, "mean")`` once the ``mean`` method lands in
-    fusekin.pipeline.combine (issue 10, deliverable 1): it is the same quantity.
-    """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmean(np.stack([a, b]), axis=0)
 
 
 def nearest_classes(t_eval: np.ndarray, truth: dict, sensor: str) -> np.ndarray:
@@ -157,12 +146,11 @@ def split_summary(samples: list[dict]) -> dict:
 def trial_errors(run: SessionRun, trial, truth: dict, truth_json: dict) -> dict:
     """Squared 3-D errors (K, 25) per method on the output grid, the floor's, and the class masks."""
     kin = list(run.session.kinects)
-    comb = {m: run.combined(trial, m) for m in ["ukf", "select"] + [f"single:{k}" for k in kin]}
+    comb = {m: run.combined(trial, m) for m in ["ukf", "mean", "select"] + [f"single:{k}" for k in kin]}
     t = comb["ukf"].t
     inside = (t >= truth["t"][0]) & (t <= truth["t"][-1])
     ref = truth_on(t[inside], truth["t"], truth["joints"])
     e2 = {m: np.sum((c.joints[inside] - ref) ** 2, axis=-1) for m, c in comb.items()}
-    e2["mean"] = np.sum((mean_of_singles(*(comb[f"single:{k}"].joints[inside] for k in kin)) - ref) ** 2, axis=-1)
     sysk = [truth_on(t[inside], truth[f"{k}_t_ref"], systematic_in_pipeline(run, trial, truth, truth_json, k))
             for k in kin]
     disturbed = np.zeros(ref.shape[:2], dtype=bool)

@@ -23,6 +23,7 @@ from fusekin.frames.markers import calibrate_static, marker_segment_frames
 from fusekin.fusion.engine import Stream, fuse_streams
 from fusekin.fusion.select import choose_sensors, fallback_samples, select_joints, selection_scores
 from fusekin.fusion.recording import fuse_recording
+from fusekin.fusion.selfcal import fuse_self_calibrated
 from fusekin.io import read, reader_for
 from fusekin.io.session import Session, Trial, check_marker_names
 from fusekin.models import body_model_for, kinect_model, markerset as load_markerset, movements
@@ -186,7 +187,7 @@ def _combine_ukf(alignment, trial, recs, present, t_out, bone_lengths) -> Skelet
     """``ukf``: every aligned Kinect's frames through the filter and smoother (see :func:`combine`)."""
     streams = [Stream(k, alignment.clocks[(trial.id, k)].to_reference(recs[k].t), recs[k].joints,
                       recs[k].state, alignment.poses[k]) for k in present]
-    fused = fuse_streams(streams, t_out, bone_lengths)
+    fused = fuse_self_calibrated(streams, t_out, bone_lengths)
     # the filter's sd covers random error; joints the calibration could not correct keep a
     # systematic offset common to the sensors (fusekin.align.offsets.uncalibrated_sd)
     sys_sd = uncalibrated_sd(alignment.offsets[k] for k in present if k in alignment.offsets)

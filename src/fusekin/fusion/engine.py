@@ -107,7 +107,7 @@ def merge_events(times, t_out):
 
 
 def fuse_streams(streams, t_out, bone_lengths=None, params: FusionParams | None = None,
-                 smooth: bool = True) -> Skeleton:
+                 smooth: bool = True, sd_scale=None) -> Skeleton:
     """Fuse Kinect streams with the batched UKF (and RTS smoother) onto output times.
 
     Parameters
@@ -124,6 +124,8 @@ def fuse_streams(streams, t_out, bone_lengths=None, params: FusionParams | None 
     smooth : bool
         Rauch-Tung-Striebel smoothing over the filtered states (offline); False returns the filtered
         states (what an online fuser would have output).
+    sd_scale : array_like, shape (S, 25), optional
+        Multiplier of the noise model's sd per sensor and joint (:class:`fusekin.fusion.ukf.FilterModel`).
 
     Returns
     -------
@@ -170,7 +172,7 @@ def fuse_streams(streams, t_out, bone_lengths=None, params: FusionParams | None 
     if not np.isfinite(t_out).all() or (np.diff(t_out) < 0).any():
         raise ValueError("t_out must be finite and non-decreasing")
     streams = [_check_stream(i, s) for i, s in enumerate(streams)]
-    model = make_model([s.pose for s in streams], bone_lengths, params, track_lag=smooth)
+    model = make_model([s.pose for s in streams], bone_lengths, params, track_lag=smooth, sd_scale=sd_scale)
     ev = _merge_streams(streams, t_out)
     blocks = [_Blocks(s, st, order, model) for s, (st, order) in enumerate(zip(streams, ev.order))]
     per_stream, frames_per_output = _output_intervals(ev, len(t_out), len(streams))

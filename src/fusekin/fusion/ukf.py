@@ -98,6 +98,8 @@ class FilterModel:
     unconfirmed_var : float
         ``unconfirmed_position_sd ** 2``, m^2: the least position variance per axis of a joint
         re-acquired from one sensor and not yet confirmed by another (0: no such bookkeeping).
+    sd_scale : ndarray, shape (S, J), or None
+        Multiplier of the noise model's sd of each sensor's joints (:mod:`.selfcal`); None: 1.
     """
 
     params: FusionParams
@@ -115,6 +117,7 @@ class FilterModel:
     nobody: np.ndarray = field(default=None, repr=False)
     lost_var3: float = np.inf
     unconfirmed_var: float = 0.0
+    sd_scale: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -122,7 +125,8 @@ class FilterModel:
         return 12 if self.track_lag else 6
 
 
-def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True) -> FilterModel:
+def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True,
+               sd_scale=None) -> FilterModel:
     """Build the filter model for a set of sensors.
 
     Parameters
@@ -136,11 +140,13 @@ def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True
         E.g. :func:`load_params`.
     track_lag : bool
         See :class:`FilterModel`.
+    sd_scale : array_like, shape (S, 25), optional (see :class:`FilterModel`)
 
     Raises
     ------
     ValueError
-        On a pose that is not a rotation, or bone lengths of the wrong size.
+        On a pose that is not a rotation, bone lengths of the wrong size, or an ``sd_scale`` of the wrong
+        shape or not finite and positive.
     """
     km = kinect_model()
     R = np.array([np.asarray(p.R, dtype=float) for p in poses]).reshape(-1, 3, 3)
@@ -162,6 +168,10 @@ def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True
     w12 = merwe_weights(12, mm.alpha, mm.beta, mm.kappa)
     nobody = np.zeros(len(km.joints), dtype=bool)
     nobody.flags.writeable = False
+    if sd_scale is not None:
+        sd_scale = np.asarray(sd_scale, dtype=float)
+        if sd_scale.shape != (len(R), len(km.joints)) or not (np.isfinite(sd_scale).all() and (sd_scale > 0).all()):
+            raise ValueError(f"sd_scale must be finite and positive, shape ({len(R)}, {len(km.joints)})")
     return FilterModel(
         params=params, R_cam=R, t_cam=t, bones=bones, lengths=lengths[keep],
         batches=tuple((bones[b], lengths[keep][b]) for b in _con.bone_batches(bones)),
@@ -169,7 +179,7 @@ def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True
         q=mm.q, exclude=capsule_exclusion(params.noise.capsule_bones, len(km.joints)),
         track_lag=track_lag, predictor=make_predictor(mm.q, track_lag), bone_terms=_con.bone_terms(w12),
         nobody=nobody, lost_var3=3.0 * mm.lost_position_sd ** 2,
-        unconfirmed_var=(mm.unconfirmed_position_sd ** 2 if len(R) > 1 else 0.0),
+        unconfirmed_var=(mm.unconfirmed_position_sd ** 2 if len(R) > 1 else 0.0), sd_scale=sd_scale,
     )
 
 
@@ -206,6 +216,8 @@ def prepare_frames(joints, state, sensor: int, model: FilterModel) -> Frame:
     """
     nm = model.params.noise
     z, R, usable, tracked = lab_measurements(joints, state, model.R_cam[sensor], model.t_cam[sensor], nm)
+    if model.sd_scale is not None:
+        R = R * (model.sd_scale[sensor] ** 2)[:, None, None]
     tracked &= usable
     n = model.n
     z_pad = np.zeros(z.shape + (n + 1,))

@@ -119,6 +119,27 @@ def format_alignment(rep: dict) -> str:
     return "\n".join(lines)
 
 
+def self_calibration_notes(info: dict) -> list[str]:
+    """The fusion's estimates from the trial's own data (:func:`fusekin.fusion.selfcal.fuse_self_calibrated`),
+    one line per sensor: the systematic error removed and the jitter measured per joint group (mm), and
+    the sensor's noise multiplier (its share of the jitter). Nothing when the fusion did not estimate them."""
+    rms, jit = info.get("systematic_rms_m"), info.get("jitter_sd_m")
+    if not rms or not jit:
+        return []
+    km = kinect_model()
+    scale = info.get("sd_scale")
+    lines = []
+    for i, k in enumerate(info.get("sensor_names", ())):
+        def per_group(d):
+            return ", ".join(f"{g} {1000 * float(d[g][i]):.1f}" for g in km.groups if np.isfinite(d[g][i]))
+        share = ""
+        if scale is not None:
+            share = "; noise sd x" + ", ".join(f"{g} {float(np.mean(scale[i][idx])):.2f}" for g, idx in km.groups.items())
+        lines.append(f"{k}: self-calibration: systematic error removed (RMS 3-D, mm) {per_group(rms)}; "
+                     f"jitter measured (sd per axis, mm) {per_group(jit)}{share}")
+    return lines
+
+
 def trial_notes(alignment, trial, combined) -> list[str]:
     """What a trial's output left out or distrusted, one line each, for the ``#`` lines of
     ``fused.csv`` / ``angles.csv`` (FORMATS sec. 4: fusekin says what it skipped): Kinects that could
@@ -133,6 +154,7 @@ def trial_notes(alignment, trial, combined) -> list[str]:
     for i, k in enumerate(names):
         notes.append(f"{k}: {int(info['frames'][i])} frames fused, {int(info['dropped_frames'][i])} dropped "
                      f"(no finite time), {int(info['gated'][i].sum())} measurements gated")
+    notes += self_calibration_notes(info)
     if combined.flags is not None and len(combined.flags):
         n_pred = int((combined.flags & FLAG_PREDICTED).astype(bool).sum())
         if n_pred:
