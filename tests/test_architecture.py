@@ -34,6 +34,7 @@ ROOMS = {
     "fusekin.simulate": "simulate",
     "fusekin.pipeline": "pipeline",
     "fusekin.realtime": "realtime",
+    "fusekin.live": "realtime",
     "fusekin.studies": "studies",
     "fusekin.validate": "application",
     "fusekin.summary": "application",

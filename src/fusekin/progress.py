@@ -72,3 +72,65 @@ class ProgressBar:
             left = f", about {eta:.0f} s left" if done < total and frac > 0 else ""
             self.stream.write(f"{self.label}: {done}/{total} done, {failed} failed, {elapsed:.0f} s elapsed{left}\n")
         self.stream.flush()
+
+
+class StatusLine:
+    """Callable ``status(frames_in, outputs, lag_s, latency_s)``: the live status of a stream replay.
+
+    On a terminal it rewrites one line, at most every ``interval_s`` seconds, such as
+    ``replay: 1200 frames in, 600 out, lag 33 ms, latency p50 310 us p99 540 us``; otherwise (a log, a
+    pipe) it writes nothing: the command's final summary line says enough there. :meth:`close` ends
+    the line.
+
+    Parameters
+    ----------
+    label : str
+    stream : file object, default sys.stderr
+    enabled : bool, optional
+        False: silent (``--quiet``). True: draw whatever the stream. Default (None): on a terminal only.
+    interval_s : float
+        Seconds between two redraws (a percentile over all latencies so far is not free).
+
+    Examples
+    --------
+    >>> import io
+    >>> term = io.StringIO()
+    >>> s = StatusLine("replay", stream=term, enabled=True, interval_s=0.0)
+    >>> s(3, 1, 0.0333, [100e-6, 200e-6, 300e-6]); s.close()
+    >>> term.getvalue().replace("\\x1b[K", "").strip()       # \\x1b[K: clear to the end of the line
+    'replay: 3 frames in, 1 out, lag 33 ms, latency p50 200 us p99 298 us'
+    >>> quiet = io.StringIO(); StatusLine("replay", stream=quiet)(3, 1, 0.0, [1e-4]); quiet.getvalue()
+    ''
+    """
+
+    def __init__(self, label: str, stream=None, enabled: bool | None = None, interval_s: float = 0.25):
+        import numpy as np
+
+        self._percentile = np.percentile
+        self.label = label
+        self.stream = stream or sys.stderr
+        tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.enabled = tty if enabled is None else bool(enabled)
+        self.interval_s = interval_s
+        self._last = -float("inf")
+        self._drawn = False
+
+    def __call__(self, frames_in: int, outputs: int, lag_s: float, latency_s) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self._last < self.interval_s or not len(latency_s):
+            return
+        self._last = now
+        p50, p99 = (float(v) * 1e6 for v in self._percentile(latency_s, [50, 99]))
+        self.stream.write(f"\r{self.label}: {frames_in} frames in, {outputs} out, lag {lag_s * 1e3:.0f} ms, "
+                          f"latency p50 {p50:.0f} us p99 {p99:.0f} us\x1b[K")
+        self.stream.flush()
+        self._drawn = True
+
+    def close(self) -> None:
+        """End the status line (a newline after the last redraw, if any)."""
+        if self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._drawn = False

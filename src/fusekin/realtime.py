@@ -168,7 +168,8 @@ class ReplayResult:
                 "behind_s": self.behind_s}
 
 
-def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None) -> ReplayResult:
+def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None, sink=None,
+           status=None) -> ReplayResult:
     """Feed messages (objects with ``t``, ``sensor``, ``joints``, ``state``, in arrival order) through an
     online fuser.
 
@@ -180,12 +181,21 @@ def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None) -
     speed : float, optional
         Pace the replay: message i is released no earlier than ``(t_i - t_0) / speed`` seconds of wall
         time after the start (1 = real time). None: as fast as possible.
+    sink : callable, optional
+        ``sink(outputs)``: called with the list of :class:`~fusekin.skeleton.SkeletonFrame` each frame
+        releases (and the flush), before the next frame is read; its time counts in the frame's
+        latency (e.g. :mod:`fusekin.live`'s angles and output writer).
+    status : callable, optional
+        ``status(frames_in, outputs, lag_s, latency_s)`` after every frame: ``lag_s`` the stream time
+        from the last output tick to the last frame, ``latency_s`` the list of per-frame latencies so
+        far (e.g. :class:`fusekin.progress.StatusLine`).
 
     Returns
     -------
     ReplayResult
     """
     frames, lat = [], []
+    t_out = None
     t_first = t_last = None
     behind = 0.0
     wall0 = time.perf_counter()
@@ -201,10 +211,19 @@ def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None) -
             else:
                 behind = max(behind, now - due)
         c0 = time.perf_counter()
-        frames += fuser.push(m.t, m.sensor, m.joints, m.state)
+        out = fuser.push(m.t, m.sensor, m.joints, m.state)
+        if sink is not None and out:
+            sink(out)
         lat.append(time.perf_counter() - c0)
+        frames += out
+        if status is not None:
+            t_out = out[-1].t if out else t_out
+            status(len(lat), len(frames), m.t - (t_first if t_out is None else t_out), lat)
     if t_last is not None:
-        frames += fuser.flush(t_last)
+        out = fuser.flush(t_last)
+        if sink is not None and out:
+            sink(out)
+        frames += out
     wall = time.perf_counter() - wall0
     return ReplayResult(
         stack_frames(frames, {"sensors": list(fuser.sensors)}),
@@ -213,9 +232,10 @@ def replay(messages: Iterable, fuser: OnlineFuser, speed: float | None = None) -
 
 
 def replay_mcap(path, speed: float | None = None, params: FusionParams | None = None,
-                rate_hz: float = 30.0) -> ReplayResult:
+                rate_hz: float = 30.0, sink=None, status=None) -> ReplayResult:
     """Replay a fusekin skeleton MCAP file (:mod:`fusekin.io.mcap`) through an :class:`OnlineFuser`
-    built from its calibration record (poses, bone lengths, and any joint offsets still to remove).
+    built from its calibration record (poses, bone lengths, and any joint offsets still to remove);
+    ``sink`` and ``status`` as :func:`replay`.
 
     Raises
     ------
@@ -230,7 +250,7 @@ def replay_mcap(path, speed: float | None = None, params: FusionParams | None = 
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"{CALIBRATION_RECORD}: malformed joint_offsets ({exc})") from None
     fuser = OnlineFuser(header.sensors, header.poses, header.bone_lengths, params, rate_hz, offsets)
-    return replay(_bounded_ticks(iter_skeleton_messages(path, header), rate_hz, path), fuser, speed)
+    return replay(_bounded_ticks(iter_skeleton_messages(path, header), rate_hz, path), fuser, speed, sink, status)
 
 
 def _bounded_ticks(messages, rate_hz: float, path):

@@ -9,7 +9,7 @@ from fusekin import __version__
 from fusekin.cli.commands import (EXIT_BAD_INPUT, _cmd_align, _cmd_angles, _cmd_compare, _cmd_export_mcap,
                                  _cmd_fuse, _cmd_inspect, _cmd_replay, _cmd_simulate, _cmd_study_uiprmd,
                                  _cmd_validate)
-from fusekin.pipeline import FILTERS, FUSIONS, is_fusion
+from fusekin.pipeline import FILTERS, FUSIONS, TECHNIQUES, is_fusion
 from fusekin.report.text import ALIGN_GUIDE
 
 
@@ -211,15 +211,29 @@ def _add_export_mcap(sub, shared) -> None:
 def _add_replay(sub, shared) -> None:
     own = _options()
     own.add_argument("mcap", help="an MCAP skeleton stream")
-    own.add_argument("--out", required=True, help="output fused.csv")
+    own.add_argument("--out", required=True, help="output fused.csv, or an .mcap file: the live output (fused "
+                                                  "skeleton, joint angles, a Foxglove 3-D scene per tick; "
+                                                  "docs/formats.md sec. 5a)")
     own.add_argument("--speed", type=_bounded("speed"), default=None,
                      help="replay pace relative to real time (default: as fast as possible)")
     own.add_argument("--rate", type=_bounded("rate"), default=30.0, help="output rate, Hz (default 30)")
+    _add_live_options(own)
     _command(sub, "replay", _cmd_replay, [own, shared.quiet],
              help="real-time mode: the online filter on a replayed MCAP skeleton stream",
              description="Feed an MCAP skeleton stream (from `fusekin export-mcap`) frame by frame, in arrival "
                          "order, through the online fusion filter (no smoother), and write its output ticks as "
-                         "fused.csv; prints the per-frame latency. --speed paces the replay (1 = real time).")
+                         "fused.csv, or with --out OUT.mcap the fused skeleton, every tick's joint angles and a "
+                         "3-D scene Foxglove draws; a status line on a terminal, the per-frame latency at the "
+                         "end. --speed paces the replay (1 = real time).")
+
+
+def _add_live_options(own) -> None:
+    """The live angles of ``replay --out OUT.mcap``."""
+    own.add_argument("--technique", choices=TECHNIQUES, default="TP",
+                     help="segment-frame technique of the live angles (.mcap output; default TP)")
+    own.add_argument("--vertical", choices=("x", "y", "z"), default=None,
+                     help="the stream's vertical axis, where the axis-only techniques' switch points fall "
+                          "(default z for a lab-space stream, y for a camera-space one)")
 
 
 def _add_validate(sub, shared) -> None:
