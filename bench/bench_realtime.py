@@ -9,6 +9,11 @@ model: bone constraints at every output, visibility every 0.1 s; output 30 Hz). 
 latency (median, 99th percentile, max), the real-time factor (stream seconds per second of filter work),
 the time to decode the file alone, and the offline filter (``fuse_streams(smooth=False)``) per frame on
 the same frames, with the ratio of the two. Timings are only comparable within one run on one machine.
+
+Live angles (issue 11, :func:`bench_live_angles`, its own section after the fusion's): the per-tick cost
+of the angle step of ``fusekin replay --out OUT.mcap`` (``fusekin.live.LiveAngles``: segment frames and
+joint angles of one tick) and of writing the tick's three messages, each as a ratio to the fusion step
+per output tick measured in the same run, and the end-to-end live replay against the plain one.
 """
 from __future__ import annotations
 
@@ -67,5 +72,48 @@ def main(argv=None):
           f"online / offline = {res.latency_s.sum() / offline:.2f}; outputs identical: {same}")
 
 
+def bench_live_angles(seconds: float, repeats: int = 3) -> None:
+    """The live-angles section: medians of ``repeats`` runs on a stream like the one above; the fusion
+    step per tick is the online fuser's latency summed over the frames and divided by the output
+    ticks, in the same run."""
+    from fusekin.io.live_mcap import fused_mcap_output
+    from fusekin.live import LiveAngles, replay_live
+    from fusekin.skeleton import SkeletonFrame
+
+    streams = make_streams(duration=seconds, sd=0.01, seed=3)
+    fusion, angle, write, plain, live = [], [], [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "stream.mcap"
+        write_skeleton_mcap(path, [SensorStream(n, t, t, z, s) for n, t, z, s, _ in streams],
+                            {n: pose for n, _, _, _, pose in streams}, bone_lengths(), source="bench")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = replay_mcap(path)
+            plain.append(time.perf_counter() - t0)
+            sk = res.skeleton
+            frames = [SkeletonFrame(sk.t[k], sk.joints[k], sk.sd[k], sk.cov[k], int(sk.flags[k])) for k in range(len(sk))]
+            fusion.append(res.latency_s.sum() / len(frames))
+            la = LiveAngles()
+            t0 = time.perf_counter()
+            out = [la(f) for f in frames]
+            angle.append((time.perf_counter() - t0) / len(frames))
+            with fused_mcap_output(Path(d) / "w.mcap", la.names, "TP", 0.0) as w:
+                t0 = time.perf_counter()
+                for f, (a, sd) in zip(frames, out, strict=True):
+                    w.write(f.t, f.joints, f.sd, f.flags, a, sd)
+                write.append((time.perf_counter() - t0) / len(frames))
+            t0 = time.perf_counter()
+            replay_live(path, Path(d) / "live.mcap")
+            live.append(time.perf_counter() - t0)
+    fu, an, wr = (float(np.median(x)) for x in (fusion, angle, write))
+    print(f"live angles (TP), {len(frames)} ticks, median of {repeats} runs: fusion step {fu * 1e6:.0f} us per "
+          f"tick; angle step {an * 1e6:.0f} us per tick = {an / fu:.2f} x the fusion step; writing the tick's "
+          f"three messages {wr * 1e6:.0f} us = {wr / fu:.2f} x; replay --out OUT.mcap end to end "
+          f"{np.median(live) / np.median(plain):.2f} x the plain replay's wall time")
+
+
 if __name__ == "__main__":
     main()
+    _ap = argparse.ArgumentParser(add_help=False)
+    _ap.add_argument("--seconds", type=float, default=60.0)
+    bench_live_angles(_ap.parse_known_args()[0].seconds)

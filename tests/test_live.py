@@ -237,7 +237,7 @@ def test_cli_replay_to_mcap_quiet_errors_and_inputs_untouched(tmp_path, capsys):
     out = tmp_path / "out.mcap"
     assert main(["replay", str(src), "--out", str(out), "--technique", "HH"]) == 0
     cap = capsys.readouterr()
-    assert cap.err == "" and str(out) in cap.out and "HH angles" in cap.out     # no terminal: no status
+    assert cap.err == "" and str(out) in cap.out and "HH angles at" in cap.out     # no terminal: no status
     msgs, _, meta = read_back(out)
     assert json.loads(meta[LIVE_RECORD]["json"])["technique"] == "HH"
     assert {m["technique"] for _, m in msgs[ANGLES_TOPIC]} == {"HH"}
@@ -258,3 +258,28 @@ def test_cli_replay_to_mcap_quiet_errors_and_inputs_untouched(tmp_path, capsys):
         main(["replay", str(src), "--out", str(out), "--technique", "XX"])
     assert exc.value.code == 2
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []   # no partial output left
+
+
+def test_scene_leaves_out_missing_joints_and_their_bones_and_colours_predicted_ticks(tmp_path):
+    from fusekin.io.live_mcap import COLOR_MEASURED, COLOR_PREDICTED, fused_mcap_output
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(4, 25, 3))
+    J[1:3, 6] = np.nan                                  # WristLeft missing in ticks 1 and 2
+    names = angle_names()
+    with fused_mcap_output(tmp_path / "w.mcap", names, "TP", 10.0) as w:
+        for k, flags in enumerate([0, 1, 0, 0]):
+            w.write(10.0 + k / 30, J[k], np.ones(25), flags, np.zeros((10, 3)), np.full((10, 3), np.nan))
+    msgs, _, _ = read_back(tmp_path / "w.mcap")
+    bones = kinect_model().bones
+    for k, (_, up) in enumerate(msgs[SCENE_TOPIC]):
+        (e,) = up.entities
+        ok = np.isfinite(J[k]).all(axis=1)
+        pos = np.array([[s.pose.position.x, s.pose.position.y, s.pose.position.z] for s in e.spheres])
+        np.testing.assert_array_equal(pos, J[k][ok])
+        kept = [(a, b) for a, b in bones if ok[a] and ok[b]]
+        assert len(e.lines[0].points) == 2 * len(kept) < 2 * len(bones) or ok.all()
+        c = e.spheres[0].color
+        assert (c.r, c.g, c.b, c.a) == pytest.approx(COLOR_PREDICTED if k == 1 else COLOR_MEASURED)
+    skel = [m for _, m in msgs[SKELETON_TOPIC]]
+    assert skel[1]["joints"][6] == [None, None, None] and skel[1]["flags"] == 1
+    assert [lt for lt, _ in msgs[SKELETON_TOPIC]] == [round(k / 30 * 1e9) for k in range(4)]

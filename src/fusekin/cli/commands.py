@@ -223,39 +223,36 @@ def _cmd_export_mcap(args) -> int:
 
 def _cmd_replay(args) -> int:
     from fusekin.io.outputs import write_fused_csv
+    from fusekin.live import replay_live
     from fusekin.progress import StatusLine
     from fusekin.realtime import replay_mcap
 
+    live = str(args.out).lower().endswith(".mcap")
     status = StatusLine("replay", enabled=False if args.quiet else None)
     try:
-        if str(args.out).lower().endswith(".mcap"):
-            return _replay_live(args, status)
-        res = replay_mcap(args.mcap, speed=args.speed, rate_hz=args.rate, status=status)
+        if live:
+            lr = replay_live(args.mcap, args.out, method=args.technique, speed=args.speed, rate_hz=args.rate,
+                             vertical=args.vertical, status=status)
+            res = lr.replay
+        else:
+            res = replay_mcap(args.mcap, speed=args.speed, rate_hz=args.rate, status=status)
     finally:
         status.close()
-    write_fused_csv(args.out, res.skeleton.t, res.skeleton.joints, res.skeleton.sd, comments=[
-        f"fusekin replay: {args.mcap}, online filter (no smoother), {args.rate:g} Hz",
-        f"sensors: {', '.join(res.fuser.sensors)}; clock: the stream's"])
     s = res.latency_summary()
-    _say(args, f"{args.out}: {s['outputs']} outputs from {s['frames']} frames; per frame median {s['median_us']:.0f} us, "
+    if live:
+        what = (f"{s['outputs']} ticks (fused skeleton, {args.technique} angles at "
+                f"{lr.summary()['angle_median_us']:.0f} us per tick, 3-D scene)")
+    else:
+        write_fused_csv(args.out, res.skeleton.t, res.skeleton.joints, res.skeleton.sd, comments=[
+            f"fusekin replay: {args.mcap}, online filter (no smoother), {args.rate:g} Hz",
+            f"sensors: {', '.join(res.fuser.sensors)}; clock: the stream's"])
+        what = f"{s['outputs']} outputs"
+    _say(args, f"{args.out}: {what} from {s['frames']} frames; per frame median {s['median_us']:.0f} us, "
           f"p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us; {s['realtime_factor']:.0f}x faster than real "
           f"time; {int(res.fuser.gated.sum())} measurements gated"
           + (f"; joint offsets removed online for {', '.join(res.fuser.correct)}" if res.fuser.correct else "")
           + (f"; fell behind the {args.speed:g}x schedule by up to {1000 * s['behind_s']:.1f} ms"
              if args.speed is not None else ""))
-    return 0
-
-
-def _replay_live(args, status) -> int:
-    from fusekin.live import replay_live
-
-    live = replay_live(args.mcap, args.out, method=args.technique, speed=args.speed, rate_hz=args.rate,
-                       vertical=args.vertical, status=status)
-    status.close()
-    s = live.summary()
-    _say(args, f"{live.out}: {s['outputs']} ticks (skeleton, {args.technique} angles, scene) from {s['frames']} "
-               f"frames; per frame median {s['median_us']:.0f} us, p99 {s['p99_us']:.0f} us (angles "
-               f"{s['angle_median_us']:.0f} us per tick); {s['realtime_factor']:.0f}x faster than real time")
     return 0
 
 
