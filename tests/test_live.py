@@ -283,3 +283,28 @@ def test_scene_leaves_out_missing_joints_and_their_bones_and_colours_predicted_t
     skel = [m for _, m in msgs[SKELETON_TOPIC]]
     assert skel[1]["joints"][6] == [None, None, None] and skel[1]["flags"] == 1
     assert [lt for lt, _ in msgs[SKELETON_TOPIC]] == [round(k / 30 * 1e9) for k in range(4)]
+
+
+def test_status_sees_every_frame_and_the_output_lag(tmp_path):
+    src = tmp_path / "in.mcap"
+    write_stream(src, duration=1.0)
+    calls = []
+    res = replay_live(src, tmp_path / "out.mcap", status=lambda *a: calls.append((a[0], a[1], a[2], len(a[3]))))
+    n = res.replay.latency_s.size
+    assert [c[0] for c in calls] == list(range(1, n + 1)) and all(c[3] == c[0] for c in calls)
+    outs = [c[1] for c in calls]
+    assert outs == sorted(outs) and 0 < outs[-1] <= len(res.replay.skeleton)       # the flush comes after
+    lags = np.array([c[2] for c in calls[5:]])
+    assert (lags >= 0).all() and lags.max() <= 2 / 30 + 1e-9      # the output trails by at most two ticks
+
+
+def test_without_the_live_extra_the_mcap_output_is_one_line_and_nothing_written(tmp_path, capsys, monkeypatch):
+    import sys
+    src = tmp_path / "in.mcap"
+    write_stream(src, duration=0.3)
+    monkeypatch.setitem(sys.modules, "foxglove_schemas_protobuf.SceneUpdate_pb2", None)   # import fails
+    assert main(["replay", str(src), "--out", str(tmp_path / "out.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fusekin[live]" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
+    assert main(["replay", str(src), "--out", str(tmp_path / "fused.csv"), "--quiet"]) == 0   # the rest works

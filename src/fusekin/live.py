@@ -19,7 +19,7 @@ frames, which a stream does not hold.)
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +47,8 @@ def tick_angles(joints, cov, calibration=None, *, method: str = DEFAULT_TECHNIQU
     joints : array_like, shape (1, 25, 3)
         Fused joints, m (lab space), NaN where unknown.
     cov : array_like, shape (1, 25, 3, 3)
-        Their covariance, m^2 (not used yet: the sd is not computed, see Returns).
+        Their covariance, m^2, in the joints' space (before ``space``: rotated there as
+        ``space @ cov @ space.T``); not used yet: the sd is not computed, see Returns.
     calibration : array_like, shape (S, 3, 3), optional
         Per segment a constant rotation C applied to the Kinect-derived frame as ``R C`` (a
         segment-frame calibration; None: the raw frames).
@@ -147,7 +148,7 @@ class LiveResult:
     angles_sd: np.ndarray
     names: list
     angle_s: np.ndarray
-    out: Path = field(default=None)
+    out: Path | None = None
 
     def summary(self) -> dict:
         """:meth:`fusekin.realtime.ReplayResult.latency_summary` plus the angle step's median per tick
