@@ -256,7 +256,10 @@ def test_cli_replay_to_mcap_quiet_errors_and_inputs_untouched(tmp_path, capsys):
     assert _sha(src) == before
     with pytest.raises(SystemExit) as exc:
         main(["replay", str(src), "--out", str(out), "--technique", "XX"])
-    assert exc.value.code == 2
+    assert exc.value.code == 2 and "invalid choice: 'XX'" in capsys.readouterr().err
+    assert main(["replay", str(src), "--out", str(tmp_path / "f.csv"), "--technique", "HH"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no angles" in err[0] and not (tmp_path / "f.csv").exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []   # no partial output left
 
 

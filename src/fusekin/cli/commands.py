@@ -228,6 +228,11 @@ def _cmd_replay(args) -> int:
     from fusekin.realtime import replay_mcap
 
     live = str(args.out).lower().endswith(".mcap")
+    if not live and (args.technique or args.vertical):
+        print("fusekin: error: --technique and --vertical choose the live angles of an .mcap --out; "
+              f"{args.out} is a fused.csv, which has no angles", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    args.technique = args.technique or "TP"
     status = StatusLine("replay", enabled=False if args.quiet else None)
     try:
         if live:

@@ -229,7 +229,7 @@ def _add_replay(sub, shared) -> None:
 
 def _add_live_options(own) -> None:
     """The live angles of ``replay --out OUT.mcap``."""
-    own.add_argument("--technique", choices=TECHNIQUES, default="TP",
+    own.add_argument("--technique", choices=TECHNIQUES, default=None,
                      help="segment-frame technique of the live angles (.mcap output; default TP)")
     own.add_argument("--vertical", choices=("x", "y", "z"), default=None,
                      help="the stream's vertical axis, where the axis-only techniques' switch points fall "
