@@ -91,7 +91,8 @@ def bench_live_angles(seconds: float, repeats: int = 3) -> None:
             res = replay_mcap(path)
             plain.append(time.perf_counter() - t0)
             sk = res.skeleton
-            frames = [SkeletonFrame(sk.t[k], sk.joints[k], sk.sd[k], sk.cov[k], int(sk.flags[k])) for k in range(len(sk))]
+            frames = [SkeletonFrame(sk.t[k], sk.joints[k], sk.sd[k], sk.cov[k], int(sk.flags[k]))
+                      for k in range(len(sk))]
             fusion.append(res.latency_s.sum() / len(frames))
             la = LiveAngles()
             t0 = time.perf_counter()

@@ -311,3 +311,15 @@ def test_without_the_live_extra_the_mcap_output_is_one_line_and_nothing_written(
     assert len(err) == 1 and "fusekin[live]" in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
     assert main(["replay", str(src), "--out", str(tmp_path / "fused.csv"), "--quiet"]) == 0   # the rest works
+
+
+def test_a_camera_space_stream_gets_its_camera_frame_id_and_the_y_vertical(tmp_path):
+    (name, t, z, state, pose), = make_streams(duration=0.5)[:1]
+    write_skeleton_mcap(tmp_path / "c.mcap", [SensorStream("k0", t, t, z, state)], {"k0": pose}, space="k0 camera")
+    res = replay_live(tmp_path / "c.mcap", tmp_path / "o.mcap", method="HH")
+    msgs, _, meta = read_back(res.out)
+    assert json.loads(meta[LIVE_RECORD]["json"])["frame_id"] == "k0_camera"
+    assert {up.entities[0].frame_id for _, up in msgs[SCENE_TOPIC]} == {"k0_camera"}
+    sk = res.replay.skeleton
+    R, _ = kinect_segment_frames(sk.joints @ technique_space("y").T, "HH")
+    np.testing.assert_allclose(res.angles, joint_angles(R), atol=1e-9, rtol=0)

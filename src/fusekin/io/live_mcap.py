@@ -33,6 +33,7 @@ from fusekin.errors import FusekinError
 from fusekin.io.mcap import _nulls
 from fusekin.io.output_paths import atomic_output
 from fusekin.models import kinect_model
+from fusekin.skeleton import FLAG_PREDICTED
 
 SKELETON_TOPIC = "/fused/skeleton"
 ANGLES_TOPIC = "/fused/angles"
@@ -62,7 +63,8 @@ FUSED_SCHEMA = {
                    "items": {"type": "array", "minItems": 3, "maxItems": 3, "items": _NUMBER_OR_NULL}},
         "sd": {"type": "array", "minItems": 25, "maxItems": 25, "items": _NUMBER_OR_NULL,
                "description": "per joint sqrt(trace(cov) / 3), m"},
-        "flags": {"type": "integer", "minimum": 0, "description": "bit 0: no frame updated this tick"},
+        "flags": {"type": "integer", "minimum": 0,
+                  "description": "bits: 1 no frame updated any joint since the previous tick (FLAG_PREDICTED)"},
     },
     "required": ["t_s", "joints", "sd", "flags"],
 }
@@ -147,7 +149,7 @@ class _Scene:
 
     def __call__(self, log_ns: int, joints: np.ndarray, flags: int) -> bytes:
         ok = np.isfinite(joints).all(axis=1)
-        key = (ok.tobytes(), bool(flags & 1))
+        key = (ok.tobytes(), bool(flags & FLAG_PREDICTED))
         if key != self.key:
             self._build(ok, key[1])
             self.key = key
