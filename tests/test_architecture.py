@@ -33,6 +33,7 @@ ROOMS = {
     "fusekin.report": "report",
     "fusekin.simulate": "simulate",
     "fusekin.pipeline": "pipeline",
+    "fusekin.kinematics": "pipeline",
     "fusekin.realtime": "realtime",
     "fusekin.studies": "studies",
     "fusekin.validate": "application",

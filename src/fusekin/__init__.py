@@ -203,20 +203,38 @@ def fuse_trial(run, trial, fusion: str = "ukf", filter_name: str = "wavelet") ->
                            f"space: {space}; clock: reference", *trial_notes(run.alignment, tr, sk)))
 
 
-def trial_angles(run, trial, fusion: str = "select", continuous: bool = False, filter_name: str = "wavelet") -> Angles:
+def trial_angles(run, trial, fusion: str = "select", continuous: bool = False, filter_name: str = "wavelet",
+                 frame_calibration: str = "none") -> Angles:
     """Joint angles of one trial: marker reference (``MB``), the six techniques (and ``SDK``), after
-    combining the Kinects by ``fusion``."""
+    combining the Kinects by ``fusion``. ``frame_calibration`` ``"mb"`` (against the markers' static
+    frames) or ``"neutral"`` (the static pose as the neutral pose) adds each technique calibrated as
+    ``<technique>_<kind>`` (``TP_neutral``), with the calibration's residual per segment in the comments."""
     from fusekin.angles import DEFAULT_SEQUENCE, angle_axes
     from fusekin.report.text import trial_notes
 
     tr = run.trial(trial)
-    ta = run.angles(tr, fusion, continuous=continuous, filter_name=filter_name)
+    ta = run.angles(tr, fusion, continuous=continuous, filter_name=filter_name, frame_calibration=frame_calibration)
+    notes = _calibration_notes(run, fusion, frame_calibration, continuous, filter_name)
     joints = tuple(ta.model["joint"])
     seqs = {j: ta.model["joint"][j].get("euler", DEFAULT_SEQUENCE) for j in joints}
     return Angles(ta.t, ta.angles, joints, seqs, {j: angle_axes(s) for j, s in seqs.items()}, tr.id, fusion,
                   "reference" if run.session.reference else "first Kinect", _rate(ta.t),
                   comments=(f"fusekin angles: session {run.session.subject}, trial {tr.id}, fusion {fusion}",
-                            *trial_notes(run.alignment, tr, ta.combined)))
+                            *trial_notes(run.alignment, tr, ta.combined), *notes))
+
+
+def _calibration_notes(run, fusion, kind, continuous, filter_name) -> tuple:
+    """Comment lines on a frame calibration: what it is and its residual per technique and segment."""
+    if kind == "none":
+        return ()
+    from fusekin.models import segment_names
+
+    cals = run.frame_calibration(fusion, kind, continuous, filter_name)
+    segs = segment_names()
+    return (f"frame calibration {kind} from the static trial ({'marker-based static frames' if kind == 'mb' else 'static pose = neutral pose'}); "
+            "columns <technique>_" + kind + " calibrated, with limb-plane frames; residual deg per segment "
+            + ", ".join(segs),
+            *(f"  {m}_{kind} residual: " + " ".join(f"{x:.2f}" for x in c.residual_deg) for m, c in cals.items()))
 
 
 def write(result, path) -> Path:

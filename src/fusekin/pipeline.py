@@ -18,19 +18,19 @@ from fusekin.align import (SensorPose, SessionAlignment, align_session, equivale
                            uncalibrated_sd)
 from fusekin.angles import angle_columns, joint_angles
 from fusekin.errors import AlignmentError, FormatError
-from fusekin.frames.kinect import kinect_segment_frames, sdk_segment_frames
+from fusekin.frames.kinect import sdk_segment_frames
 from fusekin.frames.markers import calibrate_static, marker_segment_frames
 from fusekin.fusion.engine import Stream, fuse_streams
 from fusekin.fusion.select import choose_sensors, fallback_samples, select_joints, selection_scores
 from fusekin.fusion.recording import fuse_recording
 from fusekin.io import read, reader_for
 from fusekin.io.session import Session, Trial, check_marker_names
-from fusekin.models import body_model_for, kinect_model, markerset as load_markerset, movements
+from fusekin.kinematics import TECHNIQUES, check_frame_calibration, frame_calibration, kinect_angles, mb_targets, technique_space
+from fusekin.models import body_model_for, kinect_model, markerset as load_markerset, movements, segment_names
 from fusekin.preprocess import FILTERS, fill_gaps, resample_cubic, smooth
 from fusekin.recording import KinectRecording, MarkerRecording
 from fusekin.skeleton import Skeleton, output_grid
 
-TECHNIQUES = ("TP", "HH", "EB", "SP", "SF", "PM")
 #: The ways of combining the Kinects (:func:`combine`); ``single:SENSOR`` names one of the session's.
 FUSIONS = ("ukf", "mean", "select", "single:SENSOR")
 
@@ -227,30 +227,6 @@ def reference_angles(ref: MarkerRecording, calibration, filter_name: str = "wave
     return joint_angles(R, model)
 
 
-def technique_space(vertical: str = "z") -> np.ndarray:
-    """Rotation (3, 3) from lab coordinates to the space the techniques are applied in.
-
-    The axis-only techniques depend on the coordinates they are applied in (their switch points are
-    fixed directions). The study applied them in Kinect camera space, where y is vertical; fusekin
-    applies them to lab-space skeletons rotated so that the lab vertical becomes y, so that their
-    switches fall where the study's did (upright segments near n = +-e2) whatever the fusion method.
-    Joint angles from TP, which uses a third joint, do not depend on this choice.
-    """
-    k = "xyz".index(vertical)
-    # cyclic permutation taking the vertical axis to y keeps the frame right-handed
-    perm = [(k + 2) % 3, k, (k + 1) % 3]
-    return np.eye(3)[perm]
-
-
-def kinect_angles(combined: Skeleton, t_eval: np.ndarray, methods=TECHNIQUES, continuous: bool = False,
-                  vertical: str = "z", model: dict | None = None) -> dict:
-    """Joint angles of each technique from a combined skeleton, resampled (cubic, joints first as the
-    study did) onto ``t_eval``: method -> (len(t_eval), 10, 3) degrees. The techniques are applied in
-    :func:`technique_space` of the lab's ``vertical`` axis."""
-    joints = resample_cubic(combined.t, combined.joints, t_eval) @ technique_space(vertical).T
-    return {m: joint_angles(kinect_segment_frames(joints, m, continuous=continuous)[0], model) for m in methods}
-
-
 def sdk_angles(rec: KinectRecording, clock, t_eval, model: dict | None = None) -> np.ndarray | None:
     """Angles from the SDK's own joint orientations (single sensor), on ``t_eval``; None without them."""
     if rec.orientations is None:
@@ -297,10 +273,12 @@ def trial_times(session: Session, alignment: SessionAlignment, trial: Trial, rec
 
 def trial_angles(session: Session, trial: Trial, method: str, alignment: SessionAlignment,
                  calibration, recs: dict, bone_lengths=None, continuous: bool = False,
-                 filter_name: str = "wavelet") -> TrialAngles:
+                 filter_name: str = "wavelet", frame_cal: tuple | None = None) -> TrialAngles:
     """Angles of the marker-based reference (``MB``), the six techniques, and ``SDK`` where the input
     carries orientations, for one trial, on the reference clock (or the first sensor's without one).
-    ``filter_name`` applies to the markers and to the Kinect trajectories of select/single."""
+    ``filter_name`` applies to the markers and to the Kinect trajectories of select/single.
+    ``frame_cal`` = (kind, technique -> FrameCalibration) adds each technique calibrated, with limb-plane
+    frames (``axial``), as ``<technique>_<kind>`` beside the raw one."""
     ref = session.reference
     t_eval = trial_times(session, alignment, trial, recs)
     t_out = output_grid(t_eval[0], t_eval[-1], FUSED_RATE_HZ)
@@ -311,6 +289,11 @@ def trial_angles(session: Session, trial: Trial, method: str, alignment: Session
         angles["MB"] = reference_angles(recs[ref], calibration, filter_name, model)
     vertical = session.vertical if alignment.frame == "lab" else "y"
     angles.update(kinect_angles(comb, t_eval, continuous=continuous, vertical=vertical, model=model))
+    if frame_cal is not None:
+        kind, cals = frame_cal
+        cal = kinect_angles(comb, t_eval, continuous=continuous, vertical=vertical, model=model,
+                            offsets={m: c.offset for m, c in cals.items()}, axial=True)
+        angles.update({f"{m}_{kind}": a for m, a in cal.items()})
     if method.startswith("single:"):
         k = method.split(":", 1)[1]
         sdk = sdk_angles(recs[k], alignment.clocks[(trial.id, k)], t_eval, model)
@@ -344,6 +327,7 @@ class SessionRun:
     def __init__(self, session: Session, refine: bool = True, calibrate: bool = True):
         self.session = session
         self.data: dict = {}
+        self._frame_cal: dict = {}
         self.alignment = read_and_align(session, self.data, refine=refine, calibrate=calibrate)
         static = self.data[session.static.id]
         self.calibration = calibration_for(session, static)
@@ -367,8 +351,27 @@ class SessionRun:
             self.data[trial.id] = read_trial(self.session, trial)
         return self.data[trial.id]
 
+    def frame_calibration(self, method: str, kind: str, continuous: bool = False,
+                          filter_name: str = "wavelet") -> dict:
+        """Technique -> FrameCalibration from the static trial combined by ``method`` (``mb``: against the
+        reference's static frames; ``neutral``: :func:`fusekin.kinematics.frame_calibration`), cached.
+        FormatError for ``mb`` without the reference's static trial."""
+        key = (method, kind, continuous, filter_name)
+        if key not in self._frame_cal:
+            st = self.session.static
+            check_frame_calibration(self.session, kind, self.calibration is not None)
+            recs = self.data[st.id]
+            t = trial_times(self.session, self.alignment, st, recs)
+            comb = combine(method, self.session, self.alignment, st, recs, output_grid(t[0], t[-1], FUSED_RATE_HZ),
+                           self.bone_lengths, filter_name)
+            Q = technique_space(self.session.vertical if self.alignment.frame == "lab" else "y")
+            joints = resample_cubic(comb.t, comb.joints, t) @ Q.T
+            target = mb_targets(self.calibration.static_frames if self.calibration else {}, segment_names(), Q)
+            self._frame_cal[key] = frame_calibration(joints, kind, target, continuous=continuous)
+        return self._frame_cal[key]
+
     def angles(self, trial: Trial | str, method: str, continuous: bool = False,
-               filter_name: str = "wavelet") -> TrialAngles:
+               filter_name: str = "wavelet", frame_calibration: str = "none") -> TrialAngles:
         """Joint angles of one trial: the marker reference (``MB``), the six techniques and, for
         ``single:SENSOR`` with SDK orientations, ``SDK`` (:func:`trial_angles`).
 
@@ -388,8 +391,10 @@ class SessionRun:
             were computed from (30 Hz grid, see :meth:`combined`).
         """
         trial = self.trial(trial)
+        fc = None if frame_calibration == "none" else (
+            frame_calibration, self.frame_calibration(method, frame_calibration, continuous, filter_name))
         return trial_angles(self.session, trial, method, self.alignment, self.calibration,
-                            self.recs(trial), self.bone_lengths, continuous, filter_name)
+                            self.recs(trial), self.bone_lengths, continuous, filter_name, fc)
 
     def combined(self, trial: Trial | str, method: str, filter_name: str = "wavelet") -> Skeleton:
         """One trial's Kinects combined into one skeleton (:func:`combine`).

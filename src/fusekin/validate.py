@@ -17,11 +17,13 @@ from fusekin.batch import run_all
 from fusekin.errors import AlignmentError, FormatError
 from fusekin.io.output_paths import atomic_output
 from fusekin.io.session import read_session
-from fusekin.models import body_model, body_model_for, joint_names, movements, settings
+from fusekin.kinematics import residual_table
+from fusekin.models import body_model, body_model_for, joint_names, movements, segment_names, settings
 from fusekin.pipeline import SessionRun, TrialAngles, primary_of
 from fusekin.preprocess import detect_movement, time_normalise
 from fusekin.report.figures import plot_curves
-from fusekin.report.tables import movement_markdown, records_csv, table1_csv, validation_summary_markdown
+from fusekin.report.tables import (movement_markdown, records_csv, residual_markdown, table1_csv,
+                                   validation_summary_markdown)
 from fusekin.score import aggregate, canonical_order
 from fusekin.stats import pearson, rmse
 
@@ -84,21 +86,29 @@ class SessionResult:
     curves: dict = field(default_factory=dict)         # (fusion, movement) -> list of curve dicts
     failures: list = field(default_factory=list)       # (trial id, fusion, message)
     alignment: dict = field(default_factory=dict)
+    frame_residuals: dict = field(default_factory=dict)  # fusion -> technique -> segment -> deg
 
 
-def validate_session(path, fusions=("select",), progress=None, filter_name: str = "wavelet") -> SessionResult:
+def validate_session(path, fusions=("select",), progress=None, filter_name: str = "wavelet",
+                     continuous: bool = False, frame_calibration: str = "none") -> SessionResult:
     """Validate every trial of one session with each fusion method. A failed trial is recorded in
-    ``failures`` and the others go on; a session that cannot be aligned raises."""
+    ``failures`` and the others go on; a session that cannot be aligned raises. ``frame_calibration``
+    (``mb`` | ``neutral``) scores each technique calibrated, as ``<technique>_<kind>``, beside the raw one
+    (:meth:`fusekin.pipeline.SessionRun.angles`), and keeps the calibration's residuals."""
     session = read_session(path)
     run = SessionRun(session)
     out = SessionResult(session.subject, alignment=run.alignment.report())
     ref = session.reference
+    if frame_calibration != "none":
+        for fusion in fusions:
+            cals = run.frame_calibration(fusion, frame_calibration, continuous, filter_name)
+            out.frame_residuals[fusion] = residual_table(cals, segment_names())
     total = len(session.trials) * len(fusions)
     done = 0
     for trial in session.trials:
         for fusion in fusions:
             try:
-                ta = run.angles(trial, fusion, filter_name=filter_name)
+                ta = run.angles(trial, fusion, continuous, filter_name, frame_calibration)
                 rate = run.recs(trial)[ref].rate_hz if ref in run.recs(trial) else 30.0
                 recs, curves = trial_scores(ta, session.subject, trial, rate)
                 out.records.setdefault(fusion, []).extend(recs)
@@ -112,8 +122,8 @@ def validate_session(path, fusions=("select",), progress=None, filter_name: str 
 
 
 def _validate_one(args):
-    path, fusions, filter_name = args
-    return validate_session(path, fusions, filter_name=filter_name)
+    path, fusions, opts = args
+    return validate_session(path, fusions, None, *opts)
 
 
 def _write(path: Path, text: str):
@@ -121,7 +131,7 @@ def _write(path: Path, text: str):
         fh.write(text)
 
 
-def _validate_serially(sessions, fusions, progress, filter_name):
+def _validate_serially(sessions, fusions, progress, opts):
     """Sessions one after the other, progress over all their trials; a session that fails is None."""
     results, failures = [], []
     counts = [len(read_session(s).trials) * len(fusions) for s in sessions]
@@ -129,7 +139,7 @@ def _validate_serially(sessions, fusions, progress, filter_name):
     for s, n in zip(sessions, counts):
         try:
             results.append(validate_session(s, fusions, progress and (lambda d, t, b=base: progress(b + d, total)),
-                                            filter_name))
+                                            *opts))
         except (FormatError, AlignmentError, ValueError) as exc:
             results.append(None)
             failures.append((str(s), "*", "*", str(exc)))
@@ -137,13 +147,13 @@ def _validate_serially(sessions, fusions, progress, filter_name):
     return results, failures
 
 
-def _validate_sessions(sessions, fusions, jobs, progress, filter_name):
+def _validate_sessions(sessions, fusions, jobs, progress, opts):
     """Every session's :class:`SessionResult` (None where it failed) and the failures, (session, trial,
     fusion, message); serially or on a process pool (progress then per session)."""
     if jobs <= 1:
-        results, failures = _validate_serially(sessions, fusions, progress, filter_name)
+        results, failures = _validate_serially(sessions, fusions, progress, opts)
     else:
-        results, fails = run_all(_validate_one, [(s, tuple(fusions), filter_name) for s in sessions], jobs=jobs,
+        results, fails = run_all(_validate_one, [(s, tuple(fusions), opts) for s in sessions], jobs=jobs,
                                  progress=progress, catch=(FormatError, AlignmentError, ValueError))
         failures = [(str(f.item[0]), "*", "*", f.error) for f in fails]
     for res, s in zip(results, sessions):
@@ -190,8 +200,21 @@ def _write_fusion(out_dir: Path, fusion: str, results, order: dict, decimals: in
 INCOMPLETE_MARKER = "INCOMPLETE"
 
 
+def calibrated_order(order: dict, kind: str) -> dict:
+    """``order`` with each technique's calibrated column ``<technique>_<kind>`` right after it (side by
+    side); unchanged for ``none``.
+
+    >>> calibrated_order({"method": ("MB", "TP", "EB")}, "mb")["method"]
+    ('MB', 'TP', 'TP_mb', 'EB', 'EB_mb')
+    """
+    if kind == "none":
+        return order
+    return {**order, "method": tuple(x for m in order["method"]
+                                     for x in ((m,) if m in ("MB", "SDK") else (m, f"{m}_{kind}")))}
+
+
 def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progress=None,
-                    filter_name: str = "wavelet") -> dict:
+                    filter_name: str = "wavelet", continuous: bool = False, frame_calibration: str = "none") -> dict:
     """Validate sessions and write Table 1 per movement (CSV and Markdown), the per-trial records and
     the mean ± SD curve figures of each movement's primary joint.
 
@@ -209,6 +232,11 @@ def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progr
     filter_name : str
         Trajectory filter (:func:`fusekin.preprocess.smooth`): the study's ``wavelet`` (default),
         ``butterworth`` or ``none``.
+    continuous : bool
+        Continuity-preserving tangents for the axis-only techniques (``--continuous``).
+    frame_calibration : {"none", "mb", "neutral"}
+        Also score each technique with its segment-frame calibration, as ``<technique>_<kind>`` beside
+        the raw one in every table, and add the calibration's residual to ``summary.md``.
 
     Returns
     -------
@@ -231,16 +259,20 @@ def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progr
     marker = out_dir / INCOMPLETE_MARKER
     _write(marker, "fusekin validate started here and has not finished: the files in this folder are "
                    "partial. Rerun `fusekin validate`.\n")
-    results, failures = _validate_sessions(sessions, fusions, jobs, progress, filter_name)
+    results, failures = _validate_sessions(sessions, fusions, jobs, progress,
+                                           (filter_name, continuous, frame_calibration))
     score = settings()["score"]
-    order = canonical_order(score, joint_names())
+    order = calibrated_order(canonical_order(score, joint_names()), frame_calibration)
     files, tables, aggregated = [], {}, {}
     for fusion in fusions:
         aggregated[fusion], tables[fusion], written = _write_fusion(out_dir, fusion, results, order,
                                                                     int(score["decimals"]))
         files += written
     files.append(out_dir / "summary.md")
-    _write(files[-1], validation_summary_markdown(len(sessions), aggregated, tables, failures,
-                                                  int(score["decimals"]), movements(), order))
+    summary = validation_summary_markdown(len(sessions), aggregated, tables, failures, int(score["decimals"]),
+                                          movements(), order)
+    if frame_calibration != "none":
+        summary += "\n" + residual_markdown(frame_calibration, [r.frame_residuals for r in results if r])
+    _write(files[-1], summary)
     marker.unlink()
     return {"tables": tables, "aggregated": aggregated, "failures": failures, "files": files}

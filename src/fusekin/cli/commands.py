@@ -115,8 +115,12 @@ def _cmd_angles(args) -> int:
     def write(run, tr, ang, path):
         _say(args, fusekin.write(ang, path))
 
+    from fusekin.kinematics import check_frame_calibration
+
+    check_frame_calibration(_read_session(args.session), args.frame_calibration)   # before the alignment
     return _each_trial(args, "angles", lambda run, tr: fusekin.trial_angles(
-        run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter), write)
+        run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter,
+        frame_calibration=args.frame_calibration), write)
 
 
 def _say(args, text) -> None:
@@ -175,7 +179,8 @@ def _cmd_validate(args) -> int:
 
     res = validate_cohort(args.sessions, args.out, fusions=args.fusion, jobs=args.jobs,
                           progress=ProgressBar("validating trials", enabled=False if args.quiet else None),
-                          filter_name=args.filter)
+                          filter_name=args.filter, continuous=args.continuous,
+                          frame_calibration=args.frame_calibration)
     from fusekin.report.tables import primary_summary_markdown
 
     # a short summary (each movement's primary axis); every table is in the files (summary.md, table1_*)

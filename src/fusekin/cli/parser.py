@@ -91,7 +91,14 @@ def _options() -> argparse.ArgumentParser:
 
 def _shared_options() -> argparse.Namespace:
     """The options several commands share, each defined once."""
-    shared = argparse.Namespace(session=_options(), trial=_options(), filter=_options(), quiet=_options())
+    shared = argparse.Namespace(session=_options(), trial=_options(), filter=_options(), quiet=_options(),
+                                framecal=_options())
+    shared.framecal.add_argument("--frame-calibration", default="none", choices=("none", "mb", "neutral"),
+                                 help="segment-frame calibration from the static trial, shown beside the raw "
+                                      "techniques as <technique>_<kind>: mb (against the markers' static "
+                                      "frames; needs them), neutral (the static pose as the neutral pose); "
+                                      "both also build the upper arm and thigh from the limb plane (TP). "
+                                      "Default none: the study's frames")
     shared.session.add_argument("session", help="session folder (with session.toml: docs/bring-your-own-lab.md)")
     shared.trial.add_argument("--trial", help="trial id (a missing or wrong one lists the session's trials), or "
                                               "'all' (then --out is a folder of <trial>_<kind>.<ext> files)")
@@ -158,7 +165,8 @@ def _add_angles(sub, shared) -> None:
                      .replace(", .c3d or .trc (not for angles)", " or .c3d (angle points, docs/formats.md)"))
     own.add_argument("--format", choices=("csv", "c3d"), help="with --trial all: the kind of file per trial "
                                                               "(default csv)")
-    _command(sub, "angles", _cmd_angles, [shared.session, shared.trial, own, shared.filter, shared.quiet],
+    _command(sub, "angles", _cmd_angles, [shared.session, shared.trial, own, shared.filter, shared.framecal,
+                                          shared.quiet],
              help="joint angles of the marker reference and the six techniques (angles.csv)",
              description="Align the session's Kinects (static trial), combine them, build segment frames with "
                          "the six orthogonalisation techniques (TP HH EB SP SF PM) and the marker-based "
@@ -230,7 +238,9 @@ def _add_validate(sub, shared) -> None:
                      help="comma-separated fusions (ukf, mean, select, single:SENSOR), one set of tables each "
                           "(default: select; e.g. select,ukf for the comparison; --method is the same option)")
     own.add_argument("--jobs", type=_bounded("jobs", int), default=1, help="sessions validated in parallel (default 1)")
-    _command(sub, "validate", _cmd_validate, [own, shared.filter, shared.quiet],
+    own.add_argument("--continuous", action="store_true",
+                     help="continuity-preserving tangents for the axis-only techniques (no branch jumps)")
+    _command(sub, "validate", _cmd_validate, [own, shared.filter, shared.framecal, shared.quiet],
              help="the study's Table 1 (Pearson r, RMSE) per movement, and curve figures",
              description="For every trial of every session: angles of each technique and of the marker "
                          "reference, time-normalised over the detected movement; Pearson r and RMSE per joint, "
@@ -255,7 +265,7 @@ def _add_compare(sub, shared) -> None:
     own.add_argument("--resume", action="store_true",
                      help="reuse the finished trials of an existing report folder of the same configuration")
     own.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
-    _command(sub, "compare", _cmd_compare, [own, shared.filter, shared.quiet],
+    _command(sub, "compare", _cmd_compare, [own, shared.filter, shared.framecal, shared.quiet],
              help="the fusion-vs-selection report: every method, technique and trial against the markers",
              description="Run every trial through every combination method (ukf, mean, select, each single "
                          "Kinect) and every technique against the marker reference, and write a report folder: "

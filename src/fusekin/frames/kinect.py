@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusekin.errors import FormatError
+from fusekin.frames.axial import axial_frames
 from fusekin.frames.orthogonalization import (AXIS_ONLY, METHODS, _unit, continuous_tangent,
                                               tangents, three_points)
 from fusekin.frames.segment import SegmentFrames
@@ -85,7 +86,8 @@ def _kinect_table(model: dict) -> _KinectTable:
                         t_axis, t_sign, b_sign)
 
 
-def kinect_segment_frames(joints, method: str, model: dict | None = None, continuous: bool = False):
+def kinect_segment_frames(joints, method: str, model: dict | None = None, continuous: bool = False,
+                          axial: bool = False):
     """Segment frames from Kinect joints with one of the six orthogonalisation techniques.
 
     zeta = unit(top - bottom) of the segment's ``kinect_axis``; origin = their midpoint. Then
@@ -107,6 +109,10 @@ def kinect_segment_frames(joints, method: str, model: dict | None = None, contin
         Axis-only methods: use :func:`continuous_tangent` (the previous frame's tangent carried forward,
         started from ``method``'s tangent) instead of the memoryless rule. No effect on ``TP``, whose
         frame is fixed by the third joint.
+    axial : bool
+        Hand the ``axial_plane`` segments (upper arm, thigh) over to the plane of their long axis and the
+        next segment's where the joint is flexed (:func:`fusekin.frames.axial.axial_frames`), for the
+        techniques of the model's ``[axial] techniques``. Off by default: the study's frames.
 
     Returns
     -------
@@ -152,6 +158,8 @@ def kinect_segment_frames(joints, method: str, model: dict | None = None, contin
         t, b = tab.t_sign * t, tab.b_sign * b
         xi, eta = (t, b) if tab.t_axis == "xi" else (b, t)
     R = np.stack([eta, zeta, xi], axis=-1)
+    if axial:
+        R = axial_frames(R, zeta, model, method)
     R[~np.isfinite(R).all(axis=(-2, -1))] = np.nan
     return SegmentFrames(R, origin)
 

@@ -226,6 +226,32 @@ def validation_summary_markdown(n_sessions: int, aggregated: dict, tables: dict,
     return "\n".join(lines) + "\n"
 
 
+def residual_markdown(kind: str, per_session) -> str:
+    """The segment-frame calibration's residual: per fusion, technique and segment, the RMS angle of the
+    per-frame offset about its mean over the static pose (degrees), mean ± SD over sessions.
+
+    Parameters
+    ----------
+    kind : str
+        ``mb`` or ``neutral``.
+    per_session : sequence of dict
+        Per session, fusion -> technique -> segment -> degrees
+        (:func:`fusekin.kinematics.residual_table`).
+    """
+    lines = [f"## Segment-frame calibration ({kind}): residual over the static pose (degrees, mean ± SD "
+             "over sessions)", ""]
+    fusions = list(dict.fromkeys(f for ps in per_session for f in ps))
+    for f in fusions:
+        techs = list(dict.fromkeys(t for ps in per_session for t in ps.get(f, {})))
+        segs = list(dict.fromkeys(s for ps in per_session for t in ps.get(f, {}).values() for s in t))
+        lines += [f"{f}:", "", "| technique | " + " | ".join(segs) + " |", "|---|" + "---|" * len(segs)]
+        for t in techs:
+            cells = [_pooled_mean_sd([ps[f][t][s] for ps in per_session if t in ps.get(f, {})], 1) for s in segs]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------ UI-PRMD
 
 def _pooled_mean_sd(vals, decimals: int) -> str:

@@ -1,0 +1,164 @@
+"""Joints -> segment frames -> (calibrated) frames -> joint angles: the one path from a skeleton to its
+angles, a pure function of the joints (time on axis 0) with the frame calibration passed in.
+
+:func:`technique_angles` is what every caller runs (the offline pipeline, an unscented transform pushing
+sigma points through it, a live tick): ``technique_angles(joints, method, offsets, model, continuous,
+axial)``. :func:`frame_calibration` estimates the offsets from a static pose
+(:mod:`fusekin.frames.calibration`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from fusekin.angles import joint_angles
+from fusekin.errors import FormatError
+from fusekin.frames.calibration import (FrameCalibration, apply_offsets, estimate_offsets, is_still,
+                                        neutral_offsets, still_frames)
+from fusekin.frames.kinect import kinect_segment_frames
+from fusekin.models import body_model
+from fusekin.preprocess import resample_cubic
+
+TECHNIQUES = ("TP", "HH", "EB", "SP", "SF", "PM")
+
+
+def technique_space(vertical: str = "z") -> np.ndarray:
+    """Rotation (3, 3) from lab coordinates to the space the techniques are applied in.
+
+    The axis-only techniques depend on the coordinates they are applied in (their switch points are
+    fixed directions). The study applied them in Kinect camera space, where y is vertical; fusekin
+    applies them to lab-space skeletons rotated so that the lab vertical becomes y, so that their
+    switches fall where the study's did (upright segments near n = +-e2) whatever the fusion method.
+    Joint angles from TP, which uses a third joint, do not depend on this choice.
+    """
+    k = "xyz".index(vertical)
+    # cyclic permutation taking the vertical axis to y keeps the frame right-handed
+    perm = [(k + 2) % 3, k, (k + 1) % 3]
+    return np.eye(3)[perm]
+
+
+def segment_frames(joints, method: str, offsets=None, model: dict | None = None, continuous: bool = False,
+                   axial: bool = False) -> np.ndarray:
+    """Calibrated segment frames of one technique: R_k C.
+
+    Parameters
+    ----------
+    joints : array_like, shape (N, 25, 3)
+        Metres, in the technique's space (:func:`technique_space`), JointType order, NaN where unknown.
+    method : str
+        ``TP HH EB SP SF PM``.
+    offsets : array_like, shape (S, 3, 3), optional
+        :attr:`FrameCalibration.offset`; None: uncalibrated.
+    model : dict, optional
+        Parsed body model; default body11.
+    continuous, axial : bool
+        :func:`fusekin.frames.kinect.kinect_segment_frames`.
+
+    Returns
+    -------
+    ndarray, shape (N, S, 3, 3)
+        [eta zeta xi] per segment, NaN where undefined.
+    """
+    R = kinect_segment_frames(joints, method, model, continuous=continuous, axial=axial).R
+    return apply_offsets(R, offsets)
+
+
+def technique_angles(joints, method: str, offsets=None, model: dict | None = None, continuous: bool = False,
+                     axial: bool = False) -> np.ndarray:
+    """Joint angles (N, J, 3), degrees, of one technique from joints: :func:`segment_frames` then
+    :func:`fusekin.angles.joint_angles` (each joint's Euler sequence in ``model``)."""
+    return joint_angles(segment_frames(joints, method, offsets, model, continuous, axial), model)
+
+
+def kinect_angles(combined, t_eval: np.ndarray, methods=TECHNIQUES, continuous: bool = False,
+                  vertical: str = "z", model: dict | None = None, offsets: dict | None = None,
+                  axial: bool = False) -> dict:
+    """Joint angles of each technique from a combined skeleton, resampled (cubic, joints first as the
+    study did) onto ``t_eval``: method -> (len(t_eval), 10, 3) degrees. The techniques are applied in
+    :func:`technique_space` of the lab's ``vertical`` axis; ``offsets``: method -> (S, 3, 3) frame
+    calibration (None: uncalibrated)."""
+    joints = resample_cubic(combined.t, combined.joints, t_eval) @ technique_space(vertical).T
+    offsets = offsets or {}
+    return {m: technique_angles(joints, m, offsets.get(m), model, continuous, axial) for m in methods}
+
+
+def frame_calibration(joints_static, kind: str, targets=None, methods=TECHNIQUES, model: dict | None = None,
+                      continuous: bool = False, axial: bool = True) -> dict:
+    """Each technique's segment-frame calibration from a static pose.
+
+    Parameters
+    ----------
+    joints_static : array_like, shape (N, 25, 3)
+        The static pose's joints in the technique's space, metres.
+    kind : {"mb", "neutral"}
+    targets : array_like, shape (S, 3, 3) or (N, S, 3, 3)
+        ``mb``: the marker-based anatomical frames of the static trial in the same space (NaN for a
+        segment without one). Unused for ``neutral`` (the body frame of the joints).
+    methods, model, continuous, axial
+        As :func:`segment_frames` (the frames are built as in the movement trials).
+
+    Returns
+    -------
+    dict of str -> FrameCalibration
+    """
+    model = body_model() if model is None else model
+    out = {}
+    for m in methods:
+        R = segment_frames(joints_static, m, None, model, continuous, axial)
+        if kind == "mb":
+            out[m] = estimate_offsets(R, targets, "mb")
+        elif kind == "neutral":
+            out[m] = neutral_offsets(R, joints_static, model)
+        else:
+            raise ValueError(f"frame calibration must be mb or neutral, not {kind!r}")
+    return out
+
+
+def check_frame_calibration(session, kind: str, have_markers: bool | None = None) -> None:
+    """Refuse a frame calibration the session cannot give: ``mb`` needs the marker reference's static
+    trial (``have_markers``: whether its frames exist; default: whether the manifest declares both).
+    Raises FormatError naming the manifest (the CLI's one line, exit 2)."""
+    if kind not in ("none", "mb", "neutral"):
+        raise ValueError(f"frame calibration must be none, mb or neutral, not {kind!r}")
+    if have_markers is None:
+        have_markers = session.reference is not None and session.static is not None
+    if kind == "mb" and not have_markers:
+        raise FormatError(session.root / "session.toml", "--frame-calibration mb needs the marker reference's "
+                          "static trial, and this session has none (use --frame-calibration neutral)")
+
+
+def mb_targets(static_frames: dict, segments, Q) -> np.ndarray:
+    """The marker-based static frames (segment -> (R, origin), :attr:`Calibration.static_frames`) in the
+    technique space ``Q`` (3, 3), stacked in ``segments`` order: (S, 3, 3), NaN for a segment without."""
+    return np.stack([Q @ static_frames[n][0] if n in static_frames else np.full((3, 3), np.nan)
+                     for n in segments])
+
+
+def start_calibration(joints, rate_hz: float, methods=TECHNIQUES, model: dict | None = None,
+                      continuous: bool = False, axial: bool = True) -> tuple[dict, int, bool]:
+    """``neutral`` from the still frames at the start of a recording with no static trial
+    (:func:`fusekin.frames.calibration.still_frames`, settings ``[frame_calibration]`` of the model).
+
+    Returns
+    -------
+    calibrations : dict of str -> FrameCalibration
+    n_still : int
+        The leading frames used.
+    still : bool
+        Whether they passed the stillness test (False: the recording never rested; the first
+        ``still_min_s`` were used anyway, and the caller says so).
+    """
+    model = body_model() if model is None else model
+    cfg = model["frame_calibration"]
+    n = still_frames(joints, rate_hz, cfg["still_speed_m_s"], cfg["still_min_s"], cfg["still_max_s"])
+    j = np.asarray(joints, dtype=float)
+    cal = frame_calibration(j[:n], "neutral", None, methods, model, continuous, axial)
+    return cal, n, is_still(j, n, rate_hz, cfg["still_speed_m_s"])
+
+
+def residual_table(cals: dict, segments) -> dict:
+    """``{technique: {segment: residual_deg}}`` of :func:`frame_calibration`'s result (report rows)."""
+    return {m: {s: float(c.residual_deg[i]) for i, s in enumerate(segments)} for m, c in cals.items()}
+
+
+__all__ = ["FrameCalibration", "TECHNIQUES", "check_frame_calibration", "frame_calibration", "kinect_angles", "mb_targets", "residual_table",
+           "segment_frames", "start_calibration", "technique_angles", "technique_space"]
