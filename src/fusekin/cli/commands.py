@@ -200,10 +200,12 @@ def _cmd_compare(args) -> int:
 
     kw = dict(methods=[m.strip() for m in args.methods.split(",") if m.strip()], jobs=args.jobs,
               executor=args.executor, resume=args.resume, overwrite=args.overwrite, filter_name=args.filter,
+              frame_calibration=args.frame_calibration,
               progress=ProgressBar("comparing trials", enabled=not args.quiet and None),
               command=" ".join(["fusekin compare", *map(str, args.sessions), "-o", str(args.out), "--methods",
                                 args.methods, "--filter", args.filter, "--jobs", str(args.jobs), "--executor",
-                                args.executor] + ["--resume"] * args.resume + ["--overwrite"] * args.overwrite))
+                                args.executor] + ["--resume"] * args.resume + ["--overwrite"] * args.overwrite
+                     + ["--frame-calibration", args.frame_calibration] * (args.frame_calibration != "none")))
     try:
         res = compare_cohort(args.sessions, args.out, **kw) if args.sessions else compare_quick(args.out, **kw)
     except ValueError as exc:                     # an unknown method or executor: a bad argument

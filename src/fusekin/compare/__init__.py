@@ -59,11 +59,13 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def config(methods, filter_name: str) -> dict:
-    """What a trial's result depends on besides its data: fusekin's version, the methods, the filter and
-    every model file (by content hash)."""
+def config(methods, filter_name: str, frame_calibration: str = "none") -> dict:
+    """What a trial's result depends on besides its data: fusekin's version, the methods, the filter, the
+    frame calibration (only when asked for, so that earlier configurations keep their hash) and every
+    model file (by content hash)."""
     root = models_dir()
-    return {"fusekin": _version(), "methods": list(methods), "filter": filter_name,
+    cal = {} if frame_calibration == "none" else {"frame_calibration": frame_calibration}
+    return {"fusekin": _version(), "methods": list(methods), "filter": filter_name, **cal,
             "models": {str(p.relative_to(root)): _sha(p.read_bytes()) for p in sorted(root.rglob("*.toml"))}}
 
 
@@ -131,7 +133,7 @@ def prepare_folder(out: Path, cfg_hash: str, resume: bool, overwrite: bool) -> N
         raise FormatError(out, "not a fusekin report folder; nothing to resume")
 
 
-def _tasks(sessions, methods, filter_name):
+def _tasks(sessions, methods, filter_name, frame_calibration="none"):
     """Every trial of every session as a task, with its cache key. A session without a marker reference
     is refused: there is nothing to compare against."""
     tasks, keys = [], []
@@ -141,7 +143,7 @@ def _tasks(sessions, methods, filter_name):
             raise FormatError(Path(s) / "session.toml", "no marker reference: compare scores every method "
                                                         "against one")
         for tr in session.trials:
-            tasks.append(TrialTask(str(Path(s)), tr.id, tuple(methods), filter_name))
+            tasks.append(TrialTask(str(Path(s)), tr.id, tuple(methods), filter_name, frame_calibration))
             keys.append(trial_key(Path(s), tr))
     return tasks, keys
 
@@ -187,7 +189,8 @@ def provenance(command: str, cfg: dict, cfg_hash: str, sessions, origin: str | N
 
 def compare_cohort(sessions, out_dir, methods=DEFAULT_METHODS, jobs: int = 1, executor: str = "local",
                    resume: bool = False, overwrite: bool = False, progress=None, command: str = "fusekin compare",
-                   filter_name: str = "wavelet", origin: str | None = None, figures: bool = True) -> dict:
+                   filter_name: str = "wavelet", origin: str | None = None, figures: bool = True,
+                   frame_calibration: str = "none") -> dict:
     """Compare the combination methods over a cohort and write the report.
 
     Parameters
@@ -212,6 +215,9 @@ def compare_cohort(sessions, out_dir, methods=DEFAULT_METHODS, jobs: int = 1, ex
         Where the sessions came from when they are temporary (the built-in cohort).
     figures : bool
         False leaves the figures out (the tables, the same either way, in a fraction of the time).
+    frame_calibration : {"none", "mb", "neutral"}
+        Also score each technique with its segment-frame calibration, as ``<technique>_<kind>`` beside
+        the raw one in Table 1 (the headline stays the raw techniques').
 
     Returns
     -------
@@ -221,10 +227,10 @@ def compare_cohort(sessions, out_dir, methods=DEFAULT_METHODS, jobs: int = 1, ex
     """
     methods = check_methods(methods)
     out = Path(out_dir)
-    cfg = config(methods, filter_name)
+    cfg = config(methods, filter_name, frame_calibration)
     h = config_hash(cfg)
     sessions = [Path(s) for s in sessions]
-    tasks, keys = _tasks(sessions, methods, filter_name)
+    tasks, keys = _tasks(sessions, methods, filter_name, frame_calibration)
     prepare_folder(out, h, resume, overwrite)
     results, failures = _run(tasks, keys, out / "cache" / h, resume, jobs, executor, progress)
     expanded = list(dict.fromkeys(m for r in results for m in r["methods"]))

@@ -79,8 +79,10 @@ def _primary_rows(results, movement, agg, methods):
     joints = list(dict.fromkeys(r["primary"][0] for r in results if r["movement"] == movement))
     keys = [k for m in methods for k in agg[m] if k[0] == movement and k[1] in joints and k[4] == "r"]
     order = default_order()
+    base = {k: k[3].split("_")[0] for k in keys}        # a calibrated TP_mb right after TP
     rank = {k: (joints.index(k[1]), list(order["axis"]).index(k[2]) if k[2] in order["axis"] else 9,
-                list(order["method"]).index(k[3]) if k[3] in order["method"] else 99) for k in keys}
+                list(order["method"]).index(base[k]) if base[k] in order["method"] else 99, k[3] != base[k])
+            for k in keys}
     return [k[1:4] for k in sorted(dict.fromkeys(keys), key=lambda k: rank[k])]
 
 
@@ -127,7 +129,7 @@ def headline(results, methods, agg) -> Table:
         for m in methods:
             for metric, d in (("r", 3), ("rmse", 2)):
                 vals = [v["mean"] for k, v in agg[m].items() if k[:3] == (mv, joint, axis) and k[4] == metric
-                        and k[3] not in ("MB", "SDK")]
+                        and k[3] not in ("MB", "SDK") and "_" not in k[3]]     # raw techniques
                 row.append(_f(np.median(vals), d) if vals else "")
         row += [_wins(agg, mv, joint, a, b) for a, b in pairs]
         rows.append(row)

@@ -41,6 +41,7 @@ class TrialTask:
     trial: str
     methods: tuple
     filter_name: str = "wavelet"
+    frame_calibration: str = "none"
 
 
 def expand_methods(methods, kinects) -> list[str]:
@@ -131,7 +132,7 @@ def _primary_curves(curves: dict, trial, model) -> dict:
 
 def _one_method(run, trial, m, task, rate, target, out) -> None:
     """Score one method of one trial into ``out`` (records, curves, positions, selection)."""
-    ta = run.angles(trial, m, filter_name=task.filter_name)
+    ta = run.angles(trial, m, filter_name=task.filter_name, frame_calibration=task.frame_calibration)
     records, curves = trial_scores(ta, run.session.subject, trial, rate)
     out["records"][m] = [[r["joint"], r["method"], r["axis"], r["r"], r["rmse"]] for r in records]
     out["curves"][m] = _primary_curves(curves, trial, ta.model)

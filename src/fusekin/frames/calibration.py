@@ -80,7 +80,7 @@ def mean_rotation(R) -> np.ndarray:
     --------
     >>> import numpy as np
     >>> from scipy.spatial.transform import Rotation
-    >>> R = Rotation.from_euler("z", [-10, 10], degrees=True).as_matrix()
+    >>> R = Rotation.from_euler("z", [[-10], [10]], degrees=True).as_matrix()
     >>> bool(np.allclose(mean_rotation(R), np.eye(3)))
     True
     """
