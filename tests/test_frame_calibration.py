@@ -186,9 +186,9 @@ def test_still_frames_finds_the_rest_at_the_start(rng):
     t = np.arange(90) / fs
     j = np.zeros((90, 25, 3)) + rng.normal(scale=0.001, size=(90, 25, 3))
     j[:, :, 0] += np.where(t > 0.5, 0.5 * (t - 0.5), 0.0)[:, None]       # still, then 0.5 m/s
-    n = still_frames(j, fs, 0.15, 0.2, 1.0)
+    n = still_frames(j, fs, 0.3, 0.2, 1.0)
     assert 13 <= n <= 17
-    assert still_frames(j + 10.0 * t[:, None, None], fs, 0.15, 0.2, 1.0) == 6     # never still: the minimum
+    assert still_frames(j + 10.0 * t[:, None, None], fs, 0.3, 0.2, 1.0) == 6     # never still: the minimum
     assert rotation_angle_deg(np.eye(3)) == 0.0
 
 

@@ -149,10 +149,11 @@ def start_calibration(joints, rate_hz: float, methods=TECHNIQUES, model: dict | 
     """
     model = body_model() if model is None else model
     cfg = model["frame_calibration"]
-    n = still_frames(joints, rate_hz, cfg["still_speed_m_s"], cfg["still_min_s"], cfg["still_max_s"])
+    v, pc = cfg["still_speed_m_s"], cfg["still_percentile"]
+    n = still_frames(joints, rate_hz, v, cfg["still_min_s"], cfg["still_max_s"], pc)
     j = np.asarray(joints, dtype=float)
     cal = frame_calibration(j[:n], "neutral", None, methods, model, continuous, axial)
-    return cal, n, is_still(j, n, rate_hz, cfg["still_speed_m_s"])
+    return cal, n, is_still(j, n, rate_hz, v, pc)
 
 
 def residual_table(cals: dict, segments) -> dict:

@@ -252,6 +252,7 @@ def _cmd_study_uiprmd(args) -> int:
 
     try:
         md = study(args.path, out=args.out, include_incorrect=args.include_incorrect,
+                   frame_calibration=args.frame_calibration,
                    progress=ProgressBar("scoring UI-PRMD episodes", enabled=False if args.quiet else None))
     except FileNotFoundError as exc:            # no UI-PRMD folders there: a bad argument, not a bug
         print(f"fusekin: error: {exc}", file=sys.stderr)

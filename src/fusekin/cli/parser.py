@@ -287,6 +287,9 @@ def _add_study(sub, shared) -> None:
                                    "is printed)")
     own.add_argument("--include-incorrect", action="store_true",
                      help="score the incorrect repetitions too (as episodes eNN_inc)")
+    own.add_argument("--frame-calibration", default="none", choices=("none", "neutral"),
+                     help="neutral: also each technique calibrated on the episode's first still frames (the "
+                          "neutral pose; UI-PRMD has no static trial), with limb-plane frames, beside the raw one")
     _command(studies, "uiprmd", _cmd_study_uiprmd, [own, shared.quiet],
              help="UI-PRMD: the six techniques on the Kinect v2 against Vicon joint angles",
              description="For every UI-PRMD episode on disk: joint angles of the six techniques on the Kinect "

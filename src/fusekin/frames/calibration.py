@@ -22,6 +22,7 @@ R = [eta zeta xi] throughout (FORMATS sec. 6); time on axis 0.
 """
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -190,8 +191,45 @@ def body_frame(joints, model: dict) -> np.ndarray:
     return np.stack([np.cross(zeta, xi), zeta, xi], axis=-1)
 
 
+def swing(a, b) -> np.ndarray:
+    """The minimal rotation taking unit vectors ``a`` to ``b`` (about a x b), (..., 3, 3) (Rodrigues:
+    R = I + [v]x + [v]x^2 / (1 + c), v = a x b, c = a . b; NaN for opposite vectors)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    v = np.cross(a, b)
+    c = np.sum(a * b, axis=-1)[..., None, None]
+    z = np.zeros(v.shape[:-1])
+    K = np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
+                  np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.eye(3) + K + K @ K / (1.0 + c)
+
+
+def neutral_targets(R_static, joints_static, model: dict) -> np.ndarray:
+    """Every segment's anatomical frame in a still pose taken as the neutral pose, (N, S, 3, 3).
+
+    A segment whose long axis (column zeta of ``R_static``) lies within the model's
+    ``[frame_calibration] neutral_swing_deg`` of the body's (mean over the frames) is taken to be in
+    its neutral orientation: its target is the body frame (:func:`body_frame`), so that every joint angle
+    is zero there. A segment farther from it is not in its anatomical orientation (a pose such as
+    UI-PRMD's shoulder-rotation start, the arm abducted and the elbow flexed): its target is the body
+    frame swung onto the segment's own long axis by the minimal rotation (:func:`swing`), so that only
+    its twist about its long axis is calibrated. FUSEKIN'S CHOICE (the threshold).
+    """
+    Rk = np.asarray(R_static, dtype=float)
+    body = body_frame(joints_static, model)                                # (N, 3, 3)
+    zeta_b, zeta_s = body[:, :, 1], Rk[..., :, 1]                         # (N, 3), (N, S, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        off = np.degrees(np.arccos(np.clip(np.nanmean(np.sum(zeta_s * zeta_b[:, None], -1), axis=0), -1, 1)))
+    far = off > float(model.get("frame_calibration", {}).get("neutral_swing_deg", 180.0))
+    target = np.broadcast_to(body[:, None], Rk.shape).copy()
+    if far.any():
+        target[:, far] = swing(zeta_b[:, None], zeta_s[:, far]) @ body[:, None]
+    return target
+
+
 def neutral_offsets(R_static, joints_static, model: dict) -> FrameCalibration:
-    """``neutral``: the static pose is the neutral pose, every segment's target the body frame.
+    """``neutral``: the still pose is the neutral pose (:func:`neutral_targets`).
 
     Parameters
     ----------
@@ -205,17 +243,26 @@ def neutral_offsets(R_static, joints_static, model: dict) -> FrameCalibration:
     Returns
     -------
     FrameCalibration
-        Applied to the static frames themselves, every joint angle is zero up to the residual.
+        Applied to a static pose in the anatomical position itself, every joint angle is zero up to the
+        residual.
     """
-    target = body_frame(joints_static, model)[:, None]              # (N, 1, 3, 3): one for all segments
-    Rk = np.asarray(R_static, dtype=float)
-    return estimate_offsets(Rk, np.broadcast_to(target, Rk.shape), "neutral")
+    return estimate_offsets(R_static, neutral_targets(R_static, joints_static, model), "neutral")
 
 
-def still_frames(joints, rate_hz: float, speed_m_s: float, min_s: float, max_s: float) -> int:
-    """How many frames at the start of a recording count as still: the leading run in which the mean
-    joint speed (over the finite joints, m/s, by central differences) stays below ``speed_m_s``, at most
-    ``max_s`` seconds. fusekin's choice for recordings with no static trial (UI-PRMD's episodes).
+def _speeds(joints, rate_hz: float, percentile: float) -> np.ndarray:
+    """Per frame, the ``percentile`` of the finite joints' speeds (central differences), m/s, (N,)."""
+    v = np.linalg.norm(np.gradient(joints, axis=0), axis=-1) * rate_hz                 # (N, 25)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)                    # an all-NaN frame: NaN, moving
+        return np.nanpercentile(v, percentile, axis=1)
+
+
+def still_frames(joints, rate_hz: float, speed_m_s: float, min_s: float, max_s: float,
+                 percentile: float = 90.0) -> int:
+    """How many frames at the start of a recording count as still: the leading run in which the
+    ``percentile`` of the joint speeds (m/s, central differences; a high percentile, so that one moving
+    limb counts and one jittery joint does not) stays below ``speed_m_s``, at most ``max_s`` seconds.
+    fusekin's choice for recordings with no static trial (UI-PRMD's episodes).
 
     Parameters
     ----------
@@ -224,6 +271,8 @@ def still_frames(joints, rate_hz: float, speed_m_s: float, min_s: float, max_s: 
     rate_hz : float
     speed_m_s, min_s, max_s : float
         The speed threshold, and the shortest and longest still span, seconds.
+    percentile : float
+        Of the joints' speeds per frame.
 
     Returns
     -------
@@ -236,22 +285,19 @@ def still_frames(joints, rate_hz: float, speed_m_s: float, min_s: float, max_s: 
     n_max = max(n_min, int(round(max_s * rate_hz)))
     if j.shape[0] < 3:
         return min(j.shape[0], n_min)
-    v = np.linalg.norm(np.gradient(j, axis=0), axis=-1) * rate_hz                   # (N, 25)
-    with np.errstate(invalid="ignore"):
-        speed = np.nanmean(np.where(np.isfinite(v), v, np.nan), axis=1)
-    moving = ~(speed < speed_m_s)
+    moving = ~(_speeds(j, rate_hz, percentile) < speed_m_s)
     first = int(np.argmax(moving)) if moving.any() else j.shape[0]
     return int(min(max(first, n_min), n_max, j.shape[0]))
 
 
-def is_still(joints, n: int, rate_hz: float, speed_m_s: float) -> bool:
+def is_still(joints, n: int, rate_hz: float, speed_m_s: float, percentile: float = 90.0) -> bool:
     """Whether the first ``n`` frames are still by :func:`still_frames`' test."""
-    j = np.asarray(joints, dtype=float)[: max(n, 3)]
-    v = np.linalg.norm(np.gradient(j, axis=0), axis=-1) * rate_hz if len(j) >= 2 else np.zeros((1, 1))
-    with np.errstate(invalid="ignore"):
-        return bool(np.all(np.nanmean(v, axis=1)[:n] < speed_m_s))
+    j = np.asarray(joints, dtype=float)
+    if len(j) < 3:
+        return False
+    return bool(np.all(_speeds(j, rate_hz, percentile)[:n] < speed_m_s))
 
 
 __all__ = ["FRAME_CALIBRATIONS", "FrameCalibration", "apply_offsets", "body_frame", "estimate_offsets",
-           "is_still", "mean_rotation", "neutral_offsets", "rotation_angle_deg", "rotation_spread_deg",
-           "still_frames"]
+           "is_still", "mean_rotation", "neutral_offsets", "neutral_targets", "rotation_angle_deg",
+           "rotation_spread_deg", "still_frames", "swing"]

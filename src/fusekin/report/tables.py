@@ -364,3 +364,29 @@ def clock_table(clocks: dict, indent: str = "  ") -> list[str]:
     """Clock offset, rate and lag confidence per (trial, sensor)."""
     return [f"{indent}{key:<40} offset {c['offset_s']:+.4f} s  rate {c['rate']:.6f}  "
             f"confidence {c['lag_confidence']:.2f}" for key, c in clocks.items()]
+
+
+def uiprmd_median_markdown(records, entries, methods) -> str:
+    """Per movement and active joint (primary axis): the median over episodes of Pearson r and RMSE
+    (degrees) of each of ``methods`` (e.g. TP raw and calibrated), and the median Vicon range.
+
+    Parameters
+    ----------
+    records : list of dict
+        Per-episode rows (:func:`fusekin.studies.uiprmd.validate_uiprmd`).
+    entries : sequence of (movement, joint, axis)
+    methods : sequence of str
+    """
+    cols = " | ".join(f"{m} r | {m} RMSE" for m in methods)
+    lines = ["**Median over episodes, primary axis** (r; RMSE in degrees; range: median Vicon range, "
+             "degrees)", "", f"| movement | joint | axis | range | {cols} |",
+             "|---|---|---|---|" + "---|---|" * len(methods)]
+    for mv, j, ax in entries:
+        rows = [r for r in records if (r["movement"], r["joint"], r["axis"]) == (mv, j, ax)]
+        cells = [f"{np.nanmedian([r['vicon_range'] for r in rows if r['method'] == methods[0]]):.0f}"]
+        for m in methods:
+            mine = [r for r in rows if r["method"] == m]
+            cells += [f"{np.nanmedian([r['r'] for r in mine]):.3f}" if mine else "",
+                      f"{np.nanmedian([r['rmse'] for r in mine]):.1f}" if mine else ""]
+        lines.append(f"| {mv} | {j} | {ax} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

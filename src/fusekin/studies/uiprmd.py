@@ -44,10 +44,11 @@ from fusekin.frames.kinect import kinect_segment_frames
 from fusekin.frames.orthogonalization import METHODS
 from fusekin.io.output_paths import atomic_output
 from fusekin.io.uiprmd import read_uiprmd_kinect, read_uiprmd_vicon
+from fusekin.kinematics import start_calibration, technique_angles
 from fusekin.models import body_model, load_model, settings
 from fusekin.preprocess import detect_movement, fill_gaps, time_normalise
 from fusekin.recording import KinectRecording, MarkerRecording
-from fusekin.report.tables import uiprmd_markdown
+from fusekin.report.tables import uiprmd_markdown, uiprmd_median_markdown
 from fusekin.score import aggregate, canonical_order
 from fusekin.stats import pearson, rmse
 
@@ -244,7 +245,7 @@ def _window(signal: np.ndarray, fs: float, mode: str):
 
 
 def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movement: str | None = None,
-                  methods=METHODS, n: int = 101, normalise: str = "episode"):
+                  methods=METHODS, n: int = 101, normalise: str = "episode", frame_calibration: str = "none"):
     """Kinect (six techniques) and Vicon joint angles of one UI-PRMD episode, time-normalised.
 
     Parameters
@@ -265,6 +266,10 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
         repetitions). ``"detect"``: each over the movement that :func:`fusekin.preprocess.detect_movement`
         finds in its own primary angle of the movement's first active joint (TP for the Kinect), the
         whole episode where none is found.
+    frame_calibration : {"none", "neutral"}
+        ``neutral`` adds each technique calibrated as ``<technique>_neutral``: the still frames at the
+        start of the episode taken as the neutral pose (:func:`fusekin.kinematics.start_calibration`;
+        UI-PRMD has no static trial, so ``mb`` does not apply), with the limb-plane frames.
 
     Returns
     -------
@@ -280,6 +285,7 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
     for m in methods:
         R, _ = kinect_segment_frames(kinect_rec.joints, m, kmodel)
         ka[m] = _xez(joint_angles(R, kmodel), kmodel)
+    ka.update(calibrated_angles(kinect_rec, methods, kmodel, frame_calibration))
     vw, kw = (0, va.shape[0] - 1), (0, kinect_rec.n_frames - 1)
     if normalise != "episode":
         if movement is None:
@@ -290,6 +296,18 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
         kw = _window(ka.get("TP", next(iter(ka.values())))[:, ji, ai], kinect_rec.nominal_rate_hz, normalise)
     gap = int(settings()["time_normalise"]["max_gap_frames"])
     return ({m: time_normalise(a, *kw, n, gap) for m, a in ka.items()}, time_normalise(va, *vw, n, gap))
+
+
+def calibrated_angles(kinect_rec: KinectRecording, methods, kmodel: dict, frame_calibration: str) -> dict:
+    """``<technique>_neutral`` -> (N, J, 3) degrees (xi, eta, zeta), calibrated on the episode's first
+    still frames; empty for ``none``. Raises ValueError for ``mb`` (no markers' static trial here)."""
+    if frame_calibration == "none":
+        return {}
+    if frame_calibration != "neutral":
+        raise ValueError(f"UI-PRMD has no static trial: frame calibration none or neutral, not {frame_calibration!r}")
+    cals, _, _ = start_calibration(kinect_rec.joints, kinect_rec.nominal_rate_hz, methods, kmodel)
+    return {f"{m}_neutral": _xez(technique_angles(kinect_rec.joints, m, c.offset, kmodel, axial=True), kmodel)
+            for m, c in cals.items()}
 
 
 # ------------------------------------------------------------------------------------- validation
@@ -363,7 +381,7 @@ def aggregate_episodes(records, order: dict | None = None) -> list[dict]:
 
 
 def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: bool = False,
-                    normalise: str = "episode", methods=METHODS):
+                    normalise: str = "episode", methods=METHODS, frame_calibration: str = "none"):
     """Kinect (six techniques) vs Vicon joint angles over every UI-PRMD episode on disk.
 
     Parameters
@@ -376,6 +394,8 @@ def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: b
     normalise : {"episode", "detect"}
         See :func:`uiprmd_angles`; ``"detect"`` looks at the first active joint's primary angle.
     methods : sequence of str
+    frame_calibration : {"none", "neutral"}
+        See :func:`uiprmd_angles`: the calibrated techniques scored beside the raw ones.
 
     Returns
     -------
@@ -392,7 +412,8 @@ def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: b
         progress(0, len(pairs))
     for k, p in enumerate(pairs):
         krec, vrec = read_uiprmd_kinect(p.kinect_path), read_uiprmd_vicon(p.vicon_path)
-        kin, vic = uiprmd_angles(krec, vrec, movement=p.movement, methods=methods, normalise=normalise)
+        kin, vic = uiprmd_angles(krec, vrec, movement=p.movement, methods=methods, normalise=normalise,
+                                 frame_calibration=frame_calibration)
         ident = {"subject": p.subject, "movement": p.movement, "trial": p.episode}
         extra = {"correct": p.correct, "kinect_s": krec.n_frames / krec.nominal_rate_hz,
                  "vicon_s": vrec.n_frames / vrec.rate_hz}
@@ -414,7 +435,7 @@ def report_entries(aggregated) -> list[tuple[str, str, str]]:
             if (mv, j, primary_axis(mv, j)) in have]
 
 
-def uiprmd_report_markdown(aggregated, decimals: int | None = None) -> str:
+def uiprmd_report_markdown(aggregated, decimals: int | None = None, order: dict | None = None) -> str:
     """README tables: primary-axis Pearson r per technique at the knee, hip, shoulder and elbow.
 
     Only the joints each movement moves (:func:`report_entries`), each on its primary axis
@@ -427,6 +448,8 @@ def uiprmd_report_markdown(aggregated, decimals: int | None = None) -> str:
         :func:`aggregate_episodes` rows (``validate_uiprmd``'s second result).
     decimals : int, optional
         Default ``[score] decimals``.
+    order : dict, optional
+        The methods' column order; default ``[score]``'s (:func:`fusekin.score.canonical_order`).
 
     Returns
     -------
@@ -444,10 +467,12 @@ def uiprmd_report_markdown(aggregated, decimals: int | None = None) -> str:
     names = {k: v.get("name", k) for k, v in cfg["movement"].items()}
     kinds = list(dict.fromkeys(j.rsplit("_", 1)[0] for j in cfg["joints"]))
     decimals = int(settings()["score"]["decimals"] if decimals is None else decimals)
-    return uiprmd_markdown(aggregated, report_entries(aggregated), names, kinds, decimals, _order())
+    return uiprmd_markdown(aggregated, report_entries(aggregated), names, kinds, decimals,
+                           _order() if order is None else order)
 
 
-def study(root, out=None, include_incorrect: bool = False, progress: Callable | None = None) -> str:
+def study(root, out=None, include_incorrect: bool = False, progress: Callable | None = None,
+          frame_calibration: str = "none") -> str:
     """The README's UI-PRMD tables from the episodes on disk (``fusekin study uiprmd``).
 
     Parameters
@@ -460,20 +485,30 @@ def study(root, out=None, include_incorrect: bool = False, progress: Callable | 
         Score the incorrect repetitions too (:func:`validate_uiprmd`).
     progress : callable(done, total), optional
         Over episodes.
+    frame_calibration : {"none", "neutral"}
+        ``neutral``: the tables add each technique calibrated (``<technique>_neutral``) beside the raw
+        one, and a last table gives TP's median r and RMSE per movement and joint, raw and calibrated.
 
     Returns
     -------
     str
         :func:`uiprmd_report_markdown` of :func:`validate_uiprmd`.
     """
-    _, aggregated = validate_uiprmd(root, progress=progress, include_incorrect=include_incorrect)
-    md = uiprmd_report_markdown(aggregated)
+    records, aggregated = validate_uiprmd(root, progress=progress, include_incorrect=include_incorrect,
+                                          frame_calibration=frame_calibration)
+    order = _order()
+    if frame_calibration != "none":
+        order = {**order, "method": tuple(x for m in order["method"] for x in (m, f"{m}_{frame_calibration}"))}
+    md = uiprmd_report_markdown(aggregated, order=order)
+    if frame_calibration != "none":
+        md += "\n" + uiprmd_median_markdown(records, report_entries(aggregated), ("TP", f"TP_{frame_calibration}"))
     if out is not None:
         with atomic_output(Path(out)) as fh:
             fh.write(md)
     return md
 
 
-__all__ = ["AXES", "CORRECT_DIR", "INCORRECT_DIR", "UiprmdPair", "aggregate_episodes", "episode_scores",
+__all__ = ["AXES", "CORRECT_DIR", "INCORRECT_DIR", "UiprmdPair", "aggregate_episodes", "calibrated_angles",
+           "episode_scores",
            "pig_model", "primary_axis", "report_entries", "study", "uiprmd_angles", "uiprmd_models",
            "uiprmd_pairs", "uiprmd_report_markdown", "validate_uiprmd", "vicon_segment_frames"]
