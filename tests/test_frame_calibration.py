@@ -227,3 +227,22 @@ def test_angles_with_a_calibration_write_both_and_none_is_unchanged(tmp_path):
     raw, cal = b[:, cb.index("knee_r:TP:xi")], b[:, cb.index("knee_r:TP_mb:xi")]
     ok = np.isfinite(raw) & np.isfinite(cal)
     assert ok.mean() > 0.9 and np.corrcoef(raw[ok], cal[ok])[0, 1] > 0.99
+
+
+def test_validate_and_compare_show_calibrated_beside_raw(tmp_path):
+    from fusekin.compare import compare_cohort
+    from fusekin.validate import validate_cohort
+
+    res = validate_cohort([EXAMPLE], tmp_path / "v", fusions=("ukf",), frame_calibration="mb")
+    summary = (tmp_path / "v" / "summary.md").read_text()
+    assert "Segment-frame calibration (mb)" in summary and "| TP |" in summary
+    head = next(ln for ln in summary.splitlines() if ln.startswith("| movement"))
+    assert "| TP ukf | TP_mb ukf | HH ukf |" in head                    # side by side
+    rows = {(r["movement"], r["method"]): r for r in res["aggregated"]["ukf"]
+            if r["joint"] == "knee_r" and r["axis"] == "xi" and r["metric"] == "rmse"}
+    # knee flexion: the calibration removes the constant offset, so TP's RMSE falls
+    assert rows[("knee_flexion", "TP_mb")]["mean"] < rows[("knee_flexion", "TP")]["mean"]
+    compare_cohort([EXAMPLE], tmp_path / "c", methods=["ukf"], frame_calibration="mb", figures=False)
+    lines = [ln for p in sorted((tmp_path / "c").glob("table1_r_knee_flexion.csv")) for ln in p.read_text().splitlines()]
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("knee_r,xi,TP_mb,"))
+    assert lines[i - 1].startswith("knee_r,xi,TP,")                          # right after the raw TP row
