@@ -33,7 +33,7 @@ ROOMS = {
     "fusekin.report": "report",
     "fusekin.simulate": "simulate",
     "fusekin.pipeline": "pipeline",
-    "fusekin.kinematics": "pipeline",
+    "fusekin.kinematics": "kinematics",
     "fusekin.realtime": "realtime",
     "fusekin.studies": "studies",
     "fusekin.validate": "application",
@@ -44,7 +44,7 @@ ROOMS = {
     "fusekin.__main__": "cli",
 }
 
-_BELOW_PIPELINE = {"foundation", "preprocess", "io", "frames", "angles", "fusion", "align", "score"}
+_BELOW_PIPELINE = {"foundation", "preprocess", "io", "frames", "angles", "kinematics", "fusion", "align", "score"}
 
 # Which rooms each room may import (itself always allowed).
 MAY_IMPORT = {
@@ -53,6 +53,8 @@ MAY_IMPORT = {
     "io": {"foundation"},
     "frames": {"foundation"},
     "angles": {"foundation"},
+    # joints -> segment frames -> calibrated frames -> angles: one pure path for every caller
+    "kinematics": {"foundation", "preprocess", "frames", "angles"},
     # the filter knows nothing of files, segment frames, angles or scores
     "fusion": {"foundation", "preprocess"},
     "align": {"foundation", "preprocess", "frames"},

@@ -246,3 +246,16 @@ def test_validate_and_compare_show_calibrated_beside_raw(tmp_path):
     lines = [ln for p in sorted((tmp_path / "c").glob("table1_r_knee_flexion.csv")) for ln in p.read_text().splitlines()]
     i = next(k for k, ln in enumerate(lines) if ln.startswith("knee_r,xi,TP_mb,"))
     assert lines[i - 1].startswith("knee_r,xi,TP,")                          # right after the raw TP row
+
+
+def test_continuous_axis_only_frames_keep_the_calibration_across_trials(standing, rng):
+    # a static trial and a "movement" trial in the same pose, each with its own noise: with continuous
+    # tangents seeded from the static pose, the neutral calibration of every axis-only technique still
+    # gives (about) zero angles in the second trial, wherever that technique's own switch lies
+    static = standing[None] + rng.normal(scale=0.003, size=(30, 25, 3))
+    again = standing[None] + rng.normal(scale=0.003, size=(30, 25, 3))
+    for m in ("HH", "EB", "SP", "SF", "PM"):
+        cal = frame_calibration(static, "neutral", methods=(m,), continuous=True)[m]
+        assert cal.seeds is not None and cal.seeds.shape == (11, 3)
+        a = technique_angles(again, m, cal.offset, continuous=True, axial=True, seeds=cal.seeds)
+        assert np.nanmax(np.abs(np.nanmean(a, axis=0))) < 1.0, m

@@ -14,7 +14,7 @@ from fusekin.angles import joint_angles
 from fusekin.errors import FormatError
 from fusekin.frames.calibration import (FrameCalibration, apply_offsets, estimate_offsets, is_still,
                                         neutral_offsets, still_frames)
-from fusekin.frames.kinect import kinect_segment_frames
+from fusekin.frames.kinect import kinect_segment_frames, tangent_seeds
 from fusekin.models import body_model
 from fusekin.preprocess import resample_cubic
 
@@ -37,7 +37,7 @@ def technique_space(vertical: str = "z") -> np.ndarray:
 
 
 def segment_frames(joints, method: str, offsets=None, model: dict | None = None, continuous: bool = False,
-                   axial: bool = False) -> np.ndarray:
+                   axial: bool = False, seeds=None) -> np.ndarray:
     """Calibrated segment frames of one technique: R_k C.
 
     Parameters
@@ -52,33 +52,36 @@ def segment_frames(joints, method: str, offsets=None, model: dict | None = None,
         Parsed body model; default body11.
     continuous, axial : bool
         :func:`fusekin.frames.kinect.kinect_segment_frames`.
+    seeds : array_like, shape (S, 3), optional
+        With ``continuous``, the axis-only techniques' starting tangents (:attr:`FrameCalibration.seeds`).
 
     Returns
     -------
     ndarray, shape (N, S, 3, 3)
         [eta zeta xi] per segment, NaN where undefined.
     """
-    R = kinect_segment_frames(joints, method, model, continuous=continuous, axial=axial).R
+    R = kinect_segment_frames(joints, method, model, continuous=continuous, axial=axial, seeds=seeds).R
     return apply_offsets(R, offsets)
 
 
 def technique_angles(joints, method: str, offsets=None, model: dict | None = None, continuous: bool = False,
-                     axial: bool = False) -> np.ndarray:
+                     axial: bool = False, seeds=None) -> np.ndarray:
     """Joint angles (N, J, 3), degrees, of one technique from joints: :func:`segment_frames` then
     :func:`fusekin.angles.joint_angles` (each joint's Euler sequence in ``model``)."""
-    return joint_angles(segment_frames(joints, method, offsets, model, continuous, axial), model)
+    return joint_angles(segment_frames(joints, method, offsets, model, continuous, axial, seeds), model)
 
 
 def kinect_angles(combined, t_eval: np.ndarray, methods=TECHNIQUES, continuous: bool = False,
-                  vertical: str = "z", model: dict | None = None, offsets: dict | None = None,
+                  vertical: str = "z", model: dict | None = None, calibrations: dict | None = None,
                   axial: bool = False) -> dict:
     """Joint angles of each technique from a combined skeleton, resampled (cubic, joints first as the
     study did) onto ``t_eval``: method -> (len(t_eval), 10, 3) degrees. The techniques are applied in
-    :func:`technique_space` of the lab's ``vertical`` axis; ``offsets``: method -> (S, 3, 3) frame
-    calibration (None: uncalibrated)."""
+    :func:`technique_space` of the lab's ``vertical`` axis; ``calibrations``: method ->
+    :class:`FrameCalibration` (None: uncalibrated)."""
     joints = resample_cubic(combined.t, combined.joints, t_eval) @ technique_space(vertical).T
-    offsets = offsets or {}
-    return {m: technique_angles(joints, m, offsets.get(m), model, continuous, axial) for m in methods}
+    cals = calibrations or {}
+    return {m: technique_angles(joints, m, cals[m].offset if m in cals else None, model, continuous, axial,
+                                cals[m].seeds if m in cals else None) for m in methods}
 
 
 def frame_calibration(joints_static, kind: str, targets=None, methods=TECHNIQUES, model: dict | None = None,
@@ -103,11 +106,14 @@ def frame_calibration(joints_static, kind: str, targets=None, methods=TECHNIQUES
     model = body_model() if model is None else model
     out = {}
     for m in methods:
-        R = segment_frames(joints_static, m, None, model, continuous, axial)
+        # under continuous, the axis-only techniques start from their tangent of the static mean pose,
+        # here and in every movement trial, so that the offsets hold (their own start is arbitrary)
+        seeds = tangent_seeds(joints_static, m, model) if continuous and m != "TP" else None
+        R = segment_frames(joints_static, m, None, model, continuous, axial, seeds)
         if kind == "mb":
-            out[m] = estimate_offsets(R, targets, "mb")
+            out[m] = estimate_offsets(R, targets, "mb")._replace(seeds=seeds)
         elif kind == "neutral":
-            out[m] = neutral_offsets(R, joints_static, model)
+            out[m] = neutral_offsets(R, joints_static, model)._replace(seeds=seeds)
         else:
             raise ValueError(f"frame calibration must be mb or neutral, not {kind!r}")
     return out
@@ -156,10 +162,17 @@ def start_calibration(joints, rate_hz: float, methods=TECHNIQUES, model: dict | 
     return cal, n, is_still(j, n, rate_hz, v, pc)
 
 
+def start_angles(joints, rate_hz: float, methods=TECHNIQUES, model: dict | None = None) -> dict:
+    """``<technique>_neutral`` -> (N, J, 3) degrees: each technique calibrated on the recording's first
+    still frames (:func:`start_calibration`), with the limb-plane frames (``axial``), not continuous."""
+    cals, _, _ = start_calibration(joints, rate_hz, methods, model)
+    return {f"{m}_neutral": technique_angles(joints, m, c.offset, model, axial=True) for m, c in cals.items()}
+
+
 def residual_table(cals: dict, segments) -> dict:
     """``{technique: {segment: residual_deg}}`` of :func:`frame_calibration`'s result (report rows)."""
     return {m: {s: float(c.residual_deg[i]) for i, s in enumerate(segments)} for m, c in cals.items()}
 
 
 __all__ = ["FrameCalibration", "TECHNIQUES", "check_frame_calibration", "frame_calibration", "kinect_angles", "mb_targets", "residual_table",
-           "segment_frames", "start_calibration", "technique_angles", "technique_space"]
+           "segment_frames", "start_angles", "start_calibration", "technique_angles", "technique_space"]

@@ -292,7 +292,7 @@ def trial_angles(session: Session, trial: Trial, method: str, alignment: Session
     if frame_cal is not None:
         kind, cals = frame_cal
         cal = kinect_angles(comb, t_eval, continuous=continuous, vertical=vertical, model=model,
-                            offsets={m: c.offset for m, c in cals.items()}, axial=True)
+                            calibrations=cals, axial=True)
         angles.update({f"{m}_{kind}": a for m, a in cal.items()})
     if method.startswith("single:"):
         k = method.split(":", 1)[1]

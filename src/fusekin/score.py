@@ -133,6 +133,19 @@ def canonical_order(score: dict, joints) -> dict:
     return {"joint": tuple(joints), "axis": tuple(score["axes"]), "method": tuple(score["methods"])}
 
 
+def calibrated_order(order: dict, kind: str) -> dict:
+    """``order`` with each technique's calibrated column ``<technique>_<kind>`` right after it (side by
+    side); unchanged for ``none``.
+
+    >>> calibrated_order({"method": ("MB", "TP", "EB")}, "mb")["method"]
+    ('MB', 'TP', 'TP_mb', 'EB', 'EB_mb')
+    """
+    if kind == "none":
+        return order
+    return {**order, "method": tuple(x for m in order["method"]
+                                     for x in ((m,) if m in ("MB", "SDK") else (m, f"{m}_{kind}")))}
+
+
 def default_order() -> dict:
     """:func:`canonical_order` of ``[score]`` (``models/preprocess.toml``) and body11's joints."""
     return canonical_order(settings()["score"], joint_names())

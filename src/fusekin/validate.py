@@ -24,7 +24,7 @@ from fusekin.preprocess import detect_movement, time_normalise
 from fusekin.report.figures import plot_curves
 from fusekin.report.tables import (movement_markdown, records_csv, residual_markdown, table1_csv,
                                    validation_summary_markdown)
-from fusekin.score import aggregate, canonical_order
+from fusekin.score import aggregate, calibrated_order, canonical_order
 from fusekin.stats import pearson, rmse
 
 
@@ -198,19 +198,6 @@ def _write_fusion(out_dir: Path, fusion: str, results, order: dict, decimals: in
 
 
 INCOMPLETE_MARKER = "INCOMPLETE"
-
-
-def calibrated_order(order: dict, kind: str) -> dict:
-    """``order`` with each technique's calibrated column ``<technique>_<kind>`` right after it (side by
-    side); unchanged for ``none``.
-
-    >>> calibrated_order({"method": ("MB", "TP", "EB")}, "mb")["method"]
-    ('MB', 'TP', 'TP_mb', 'EB', 'EB_mb')
-    """
-    if kind == "none":
-        return order
-    return {**order, "method": tuple(x for m in order["method"]
-                                     for x in ((m,) if m in ("MB", "SDK") else (m, f"{m}_{kind}")))}
 
 
 def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progress=None,

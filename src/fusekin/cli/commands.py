@@ -115,7 +115,7 @@ def _cmd_angles(args) -> int:
     def write(run, tr, ang, path):
         _say(args, fusekin.write(ang, path))
 
-    from fusekin.kinematics import check_frame_calibration
+    from fusekin.pipeline import check_frame_calibration
 
     check_frame_calibration(_read_session(args.session), args.frame_calibration)   # before the alignment
     return _each_trial(args, "angles", lambda run, tr: fusekin.trial_angles(

@@ -52,12 +52,16 @@ class FrameCalibration(NamedTuple):
         Static frames each offset was estimated from (both frames finite).
     kind : str
         ``mb`` or ``neutral``.
+    seeds : ndarray, shape (S, 3), or None
+        The starting tangents the frames were built with (axis-only techniques under ``continuous``:
+        :func:`fusekin.frames.kinect.tangent_seeds`); the movement trials must use the same.
     """
 
     offset: np.ndarray
     residual_deg: np.ndarray
     n_frames: np.ndarray
     kind: str
+    seeds: np.ndarray | None = None
 
 
 def mean_rotation(R) -> np.ndarray:

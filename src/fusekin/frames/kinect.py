@@ -86,8 +86,21 @@ def _kinect_table(model: dict) -> _KinectTable:
                         t_axis, t_sign, b_sign)
 
 
+def tangent_seeds(joints, method: str, model: dict | None = None) -> np.ndarray:
+    """The axis-only technique's own tangent t of each segment's mean long axis over ``joints`` (N, 25, 3),
+    (S, 3): a fixed starting tangent for :func:`kinect_segment_frames` ``seeds`` (NaN where undefined).
+    Seeding a static trial and the movement trials alike keeps a frame calibration's offsets valid for
+    the axis-only techniques under ``continuous``, whose own start is arbitrary near their switch."""
+    model = body_model() if model is None else model
+    tab = _kinect_table(model)
+    j = np.asarray(joints, dtype=float)
+    with np.errstate(invalid="ignore"):
+        zeta = _unit(np.nanmean(_unit(j[:, tab.top] - j[:, tab.bottom]), axis=0))
+    return tangents(method, zeta)[0]
+
+
 def kinect_segment_frames(joints, method: str, model: dict | None = None, continuous: bool = False,
-                          axial: bool = False):
+                          axial: bool = False, seeds=None):
     """Segment frames from Kinect joints with one of the six orthogonalisation techniques.
 
     zeta = unit(top - bottom) of the segment's ``kinect_axis``; origin = their midpoint. Then
@@ -110,9 +123,10 @@ def kinect_segment_frames(joints, method: str, model: dict | None = None, contin
         started from ``method``'s tangent) instead of the memoryless rule. No effect on ``TP``, whose
         frame is fixed by the third joint.
     axial : bool
-        Hand the ``axial_plane`` segments (upper arm, thigh) over to the plane of their long axis and the
-        next segment's where the joint is flexed (:func:`fusekin.frames.axial.axial_frames`), for the
-        techniques of the model's ``[axial] techniques``. Off by default: the study's frames.
+        Limb-plane frames for the ``axial_plane`` segments where the joint is flexed, for the ``[axial]
+        techniques`` (:func:`fusekin.frames.axial.axial_frames`). Off by default: the study's frames.
+    seeds : array_like, shape (S, 3), optional
+        With ``continuous``: each segment's starting tangent (:func:`tangent_seeds`).
 
     Returns
     -------
@@ -150,7 +164,9 @@ def kinect_segment_frames(joints, method: str, model: dict | None = None, contin
         eta = np.where(is_xi, np.cross(zeta, u), u)      # zeta x xi = eta
     else:
         if continuous:
-            t = np.stack([continuous_tangent(zeta[:, k], method=method)[0]
+            t0 = [None] * zeta.shape[1] if seeds is None else [
+                x if np.isfinite(x).all() else None for x in np.asarray(seeds, dtype=float)]
+            t = np.stack([continuous_tangent(zeta[:, k], t0=t0[k], method=method)[0]
                           for k in range(zeta.shape[1])], axis=1)
             b = np.cross(zeta, t)
         else:
@@ -252,4 +268,5 @@ def sdk_segment_frames(orientations, model: dict | None = None) -> np.ndarray:
     return R_sdk @ C
 
 
-__all__ = ["AXIS_ONLY", "COLUMNS", "METHODS", "kinect_segment_frames", "parse_axis", "sdk_segment_frames"]
+__all__ = ["AXIS_ONLY", "COLUMNS", "METHODS", "kinect_segment_frames", "parse_axis", "sdk_segment_frames",
+           "tangent_seeds"]

@@ -12,7 +12,7 @@ The comparison, per episode:
   ``models/body_pig39.toml`` ``[uiprmd.kinect_segment.*]`` (UI-PRMD's skeleton has no thumbs);
 - Vicon: the marker-based frames of ``models/body_pig39.toml`` (Plug-in Gait markers, joint centres by
   its ``[point.*]`` rules, :mod:`fusekin.frames.joint_centres`), in the lab frame; no static trial
-  exists, so nothing is calibrated;
+  exists (``frame_calibration="neutral"`` takes the episode's first still frames instead);
 - both decomposed with the same joint table (body11's, ZXY, with the per-movement shoulder sequence of
   ``[uiprmd.movement.*] euler``), each time-normalised to 0-100 % of its own episode (101 samples), and
   compared by Pearson r and RMSE per joint, technique and axis.
@@ -44,12 +44,12 @@ from fusekin.frames.kinect import kinect_segment_frames
 from fusekin.frames.orthogonalization import METHODS
 from fusekin.io.output_paths import atomic_output
 from fusekin.io.uiprmd import read_uiprmd_kinect, read_uiprmd_vicon
-from fusekin.kinematics import start_calibration, technique_angles
+from fusekin.kinematics import start_angles
 from fusekin.models import body_model, load_model, settings
 from fusekin.preprocess import detect_movement, fill_gaps, time_normalise
 from fusekin.recording import KinectRecording, MarkerRecording
 from fusekin.report.tables import uiprmd_markdown, uiprmd_median_markdown
-from fusekin.score import aggregate, canonical_order
+from fusekin.score import aggregate, calibrated_order, canonical_order
 from fusekin.stats import pearson, rmse
 
 #: The data set's folder layout (Vakanski et al. 2018): correct and incorrect episodes.
@@ -267,9 +267,7 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
         finds in its own primary angle of the movement's first active joint (TP for the Kinect), the
         whole episode where none is found.
     frame_calibration : {"none", "neutral"}
-        ``neutral`` adds each technique calibrated as ``<technique>_neutral``: the still frames at the
-        start of the episode taken as the neutral pose (:func:`fusekin.kinematics.start_calibration`;
-        UI-PRMD has no static trial, so ``mb`` does not apply), with the limb-plane frames.
+        ``neutral`` adds each technique calibrated on the episode's first still frames (:func:`calibrated_angles`).
 
     Returns
     -------
@@ -299,15 +297,12 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
 
 
 def calibrated_angles(kinect_rec: KinectRecording, methods, kmodel: dict, frame_calibration: str) -> dict:
-    """``<technique>_neutral`` -> (N, J, 3) degrees (xi, eta, zeta), calibrated on the episode's first
-    still frames; empty for ``none``. Raises ValueError for ``mb`` (no markers' static trial here)."""
-    if frame_calibration == "none":
-        return {}
-    if frame_calibration != "neutral":
+    """``<technique>_neutral`` -> (N, J, 3) degrees (xi, eta, zeta) on the episode's first still frames
+    (:func:`fusekin.kinematics.start_angles`); empty for ``none``, ValueError for ``mb`` (no static trial)."""
+    if frame_calibration not in ("none", "neutral"):
         raise ValueError(f"UI-PRMD has no static trial: frame calibration none or neutral, not {frame_calibration!r}")
-    cals, _, _ = start_calibration(kinect_rec.joints, kinect_rec.nominal_rate_hz, methods, kmodel)
-    return {f"{m}_neutral": _xez(technique_angles(kinect_rec.joints, m, c.offset, kmodel, axial=True), kmodel)
-            for m, c in cals.items()}
+    return {} if frame_calibration == "none" else {k: _xez(a, kmodel) for k, a in start_angles(
+        kinect_rec.joints, kinect_rec.nominal_rate_hz, methods, kmodel).items()}
 
 
 # ------------------------------------------------------------------------------------- validation
@@ -412,8 +407,7 @@ def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: b
         progress(0, len(pairs))
     for k, p in enumerate(pairs):
         krec, vrec = read_uiprmd_kinect(p.kinect_path), read_uiprmd_vicon(p.vicon_path)
-        kin, vic = uiprmd_angles(krec, vrec, movement=p.movement, methods=methods, normalise=normalise,
-                                 frame_calibration=frame_calibration)
+        kin, vic = uiprmd_angles(krec, vrec, p.movement, methods, 101, normalise, frame_calibration)
         ident = {"subject": p.subject, "movement": p.movement, "trial": p.episode}
         extra = {"correct": p.correct, "kinect_s": krec.n_frames / krec.nominal_rate_hz,
                  "vicon_s": vrec.n_frames / vrec.rate_hz}
@@ -449,7 +443,7 @@ def uiprmd_report_markdown(aggregated, decimals: int | None = None, order: dict 
     decimals : int, optional
         Default ``[score] decimals``.
     order : dict, optional
-        The methods' column order; default ``[score]``'s (:func:`fusekin.score.canonical_order`).
+        The methods' column order; default ``[score]``'s.
 
     Returns
     -------
@@ -467,12 +461,10 @@ def uiprmd_report_markdown(aggregated, decimals: int | None = None, order: dict 
     names = {k: v.get("name", k) for k, v in cfg["movement"].items()}
     kinds = list(dict.fromkeys(j.rsplit("_", 1)[0] for j in cfg["joints"]))
     decimals = int(settings()["score"]["decimals"] if decimals is None else decimals)
-    return uiprmd_markdown(aggregated, report_entries(aggregated), names, kinds, decimals,
-                           _order() if order is None else order)
+    return uiprmd_markdown(aggregated, report_entries(aggregated), names, kinds, decimals, order or _order())
 
 
-def study(root, out=None, include_incorrect: bool = False, progress: Callable | None = None,
-          frame_calibration: str = "none") -> str:
+def study(root, out=None, include_incorrect: bool = False, progress: Callable | None = None, frame_calibration="none"):
     """The README's UI-PRMD tables from the episodes on disk (``fusekin study uiprmd``).
 
     Parameters
@@ -486,20 +478,15 @@ def study(root, out=None, include_incorrect: bool = False, progress: Callable | 
     progress : callable(done, total), optional
         Over episodes.
     frame_calibration : {"none", "neutral"}
-        ``neutral``: the tables add each technique calibrated (``<technique>_neutral``) beside the raw
-        one, and a last table gives TP's median r and RMSE per movement and joint, raw and calibrated.
+        ``neutral``: each technique calibrated beside the raw one, and TP's medians raw and calibrated.
 
     Returns
     -------
     str
         :func:`uiprmd_report_markdown` of :func:`validate_uiprmd`.
     """
-    records, aggregated = validate_uiprmd(root, progress=progress, include_incorrect=include_incorrect,
-                                          frame_calibration=frame_calibration)
-    order = _order()
-    if frame_calibration != "none":
-        order = {**order, "method": tuple(x for m in order["method"] for x in (m, f"{m}_{frame_calibration}"))}
-    md = uiprmd_report_markdown(aggregated, order=order)
+    records, aggregated = validate_uiprmd(root, progress, include_incorrect, frame_calibration=frame_calibration)
+    md = uiprmd_report_markdown(aggregated, order=calibrated_order(_order(), frame_calibration))
     if frame_calibration != "none":
         md += "\n" + uiprmd_median_markdown(records, report_entries(aggregated), ("TP", f"TP_{frame_calibration}"))
     if out is not None:
@@ -508,7 +495,6 @@ def study(root, out=None, include_incorrect: bool = False, progress: Callable | 
     return md
 
 
-__all__ = ["AXES", "CORRECT_DIR", "INCORRECT_DIR", "UiprmdPair", "aggregate_episodes", "calibrated_angles",
-           "episode_scores",
+__all__ = ["AXES", "CORRECT_DIR", "INCORRECT_DIR", "UiprmdPair", "aggregate_episodes", "calibrated_angles", "episode_scores",
            "pig_model", "primary_axis", "report_entries", "study", "uiprmd_angles", "uiprmd_models",
            "uiprmd_pairs", "uiprmd_report_markdown", "validate_uiprmd", "vicon_segment_frames"]
