@@ -115,8 +115,12 @@ def _cmd_angles(args) -> int:
     def write(run, tr, ang, path):
         _say(args, fusekin.write(ang, path))
 
+    from fusekin.pipeline import check_frame_calibration
+
+    check_frame_calibration(_read_session(args.session), args.frame_calibration)   # before the alignment
     return _each_trial(args, "angles", lambda run, tr: fusekin.trial_angles(
-        run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter), write)
+        run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter,
+        frame_calibration=args.frame_calibration), write)
 
 
 def _say(args, text) -> None:
@@ -175,7 +179,8 @@ def _cmd_validate(args) -> int:
 
     res = validate_cohort(args.sessions, args.out, fusions=args.fusion, jobs=args.jobs,
                           progress=ProgressBar("validating trials", enabled=False if args.quiet else None),
-                          filter_name=args.filter)
+                          filter_name=args.filter, continuous=args.continuous,
+                          frame_calibration=args.frame_calibration)
     from fusekin.report.tables import primary_summary_markdown
 
     # a short summary (each movement's primary axis); every table is in the files (summary.md, table1_*)
@@ -195,10 +200,12 @@ def _cmd_compare(args) -> int:
 
     kw = dict(methods=[m.strip() for m in args.methods.split(",") if m.strip()], jobs=args.jobs,
               executor=args.executor, resume=args.resume, overwrite=args.overwrite, filter_name=args.filter,
+              frame_calibration=args.frame_calibration,
               progress=ProgressBar("comparing trials", enabled=not args.quiet and None),
               command=" ".join(["fusekin compare", *map(str, args.sessions), "-o", str(args.out), "--methods",
                                 args.methods, "--filter", args.filter, "--jobs", str(args.jobs), "--executor",
-                                args.executor] + ["--resume"] * args.resume + ["--overwrite"] * args.overwrite))
+                                args.executor] + ["--resume"] * args.resume + ["--overwrite"] * args.overwrite
+                     + ["--frame-calibration", args.frame_calibration] * (args.frame_calibration != "none")))
     try:
         res = compare_cohort(args.sessions, args.out, **kw) if args.sessions else compare_quick(args.out, **kw)
     except ValueError as exc:                     # an unknown method or executor: a bad argument
@@ -267,6 +274,7 @@ def _cmd_study_uiprmd(args) -> int:
 
     try:
         md = study(args.path, out=args.out, include_incorrect=args.include_incorrect,
+                   frame_calibration=args.frame_calibration,
                    progress=ProgressBar("scoring UI-PRMD episodes", enabled=False if args.quiet else None))
     except FileNotFoundError as exc:            # no UI-PRMD folders there: a bad argument, not a bug
         print(f"fusekin: error: {exc}", file=sys.stderr)

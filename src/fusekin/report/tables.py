@@ -226,6 +226,32 @@ def validation_summary_markdown(n_sessions: int, aggregated: dict, tables: dict,
     return "\n".join(lines) + "\n"
 
 
+def residual_markdown(kind: str, per_session) -> str:
+    """The segment-frame calibration's residual: per fusion, technique and segment, the RMS angle of the
+    per-frame offset about its mean over the static pose (degrees), mean ± SD over sessions.
+
+    Parameters
+    ----------
+    kind : str
+        ``mb`` or ``neutral``.
+    per_session : sequence of dict
+        Per session, fusion -> technique -> segment -> degrees
+        (:func:`fusekin.kinematics.residual_table`).
+    """
+    lines = [f"## Segment-frame calibration ({kind}): residual over the static pose (degrees, mean ± SD "
+             "over sessions)", ""]
+    fusions = list(dict.fromkeys(f for ps in per_session for f in ps))
+    for f in fusions:
+        techs = list(dict.fromkeys(t for ps in per_session for t in ps.get(f, {})))
+        segs = list(dict.fromkeys(s for ps in per_session for t in ps.get(f, {}).values() for s in t))
+        lines += [f"{f}:", "", "| technique | " + " | ".join(segs) + " |", "|---|" + "---|" * len(segs)]
+        for t in techs:
+            cells = [_pooled_mean_sd([ps[f][t][s] for ps in per_session if t in ps.get(f, {})], 1) for s in segs]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------ UI-PRMD
 
 def _pooled_mean_sd(vals, decimals: int) -> str:
@@ -338,3 +364,29 @@ def clock_table(clocks: dict, indent: str = "  ") -> list[str]:
     """Clock offset, rate and lag confidence per (trial, sensor)."""
     return [f"{indent}{key:<40} offset {c['offset_s']:+.4f} s  rate {c['rate']:.6f}  "
             f"confidence {c['lag_confidence']:.2f}" for key, c in clocks.items()]
+
+
+def uiprmd_median_markdown(records, entries, methods) -> str:
+    """Per movement and active joint (primary axis): the median over episodes of Pearson r and RMSE
+    (degrees) of each of ``methods`` (e.g. TP raw and calibrated), and the median Vicon range.
+
+    Parameters
+    ----------
+    records : list of dict
+        Per-episode rows (:func:`fusekin.studies.uiprmd.validate_uiprmd`).
+    entries : sequence of (movement, joint, axis)
+    methods : sequence of str
+    """
+    cols = " | ".join(f"{m} r | {m} RMSE" for m in methods)
+    lines = ["**Median over episodes, primary axis** (r; RMSE in degrees; range: median Vicon range, "
+             "degrees)", "", f"| movement | joint | axis | range | {cols} |",
+             "|---|---|---|---|" + "---|---|" * len(methods)]
+    for mv, j, ax in entries:
+        rows = [r for r in records if (r["movement"], r["joint"], r["axis"]) == (mv, j, ax)]
+        cells = [f"{np.nanmedian([r['vicon_range'] for r in rows if r['method'] == methods[0]]):.0f}"]
+        for m in methods:
+            mine = [r for r in rows if r["method"] == m]
+            cells += [f"{np.nanmedian([r['r'] for r in mine]):.3f}" if mine else "",
+                      f"{np.nanmedian([r['rmse'] for r in mine]):.1f}" if mine else ""]
+        lines.append(f"| {mv} | {j} | {ax} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

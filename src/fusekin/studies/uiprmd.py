@@ -12,7 +12,7 @@ The comparison, per episode:
   ``models/body_pig39.toml`` ``[uiprmd.kinect_segment.*]`` (UI-PRMD's skeleton has no thumbs);
 - Vicon: the marker-based frames of ``models/body_pig39.toml`` (Plug-in Gait markers, joint centres by
   its ``[point.*]`` rules, :mod:`fusekin.frames.joint_centres`), in the lab frame; no static trial
-  exists, so nothing is calibrated;
+  exists (``frame_calibration="neutral"`` takes the episode's first still frames instead);
 - both decomposed with the same joint table (body11's, ZXY, with the per-movement shoulder sequence of
   ``[uiprmd.movement.*] euler``), each time-normalised to 0-100 % of its own episode (101 samples), and
   compared by Pearson r and RMSE per joint, technique and axis.
@@ -44,11 +44,12 @@ from fusekin.frames.kinect import kinect_segment_frames
 from fusekin.frames.orthogonalization import METHODS
 from fusekin.io.output_paths import atomic_output
 from fusekin.io.uiprmd import read_uiprmd_kinect, read_uiprmd_vicon
+from fusekin.kinematics import start_angles
 from fusekin.models import body_model, load_model, settings
 from fusekin.preprocess import detect_movement, fill_gaps, time_normalise
 from fusekin.recording import KinectRecording, MarkerRecording
-from fusekin.report.tables import uiprmd_markdown
-from fusekin.score import aggregate, canonical_order
+from fusekin.report.tables import uiprmd_markdown, uiprmd_median_markdown
+from fusekin.score import aggregate, calibrated_order, canonical_order
 from fusekin.stats import pearson, rmse
 
 #: The data set's folder layout (Vakanski et al. 2018): correct and incorrect episodes.
@@ -244,7 +245,7 @@ def _window(signal: np.ndarray, fs: float, mode: str):
 
 
 def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movement: str | None = None,
-                  methods=METHODS, n: int = 101, normalise: str = "episode"):
+                  methods=METHODS, n: int = 101, normalise: str = "episode", frame_calibration: str = "none"):
     """Kinect (six techniques) and Vicon joint angles of one UI-PRMD episode, time-normalised.
 
     Parameters
@@ -265,6 +266,8 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
         repetitions). ``"detect"``: each over the movement that :func:`fusekin.preprocess.detect_movement`
         finds in its own primary angle of the movement's first active joint (TP for the Kinect), the
         whole episode where none is found.
+    frame_calibration : {"none", "neutral"}
+        ``neutral`` adds each technique calibrated on the episode's first still frames (:func:`calibrated_angles`).
 
     Returns
     -------
@@ -280,6 +283,7 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
     for m in methods:
         R, _ = kinect_segment_frames(kinect_rec.joints, m, kmodel)
         ka[m] = _xez(joint_angles(R, kmodel), kmodel)
+    ka.update(calibrated_angles(kinect_rec, methods, kmodel, frame_calibration))
     vw, kw = (0, va.shape[0] - 1), (0, kinect_rec.n_frames - 1)
     if normalise != "episode":
         if movement is None:
@@ -290,6 +294,15 @@ def uiprmd_angles(kinect_rec: KinectRecording, vicon_rec: MarkerRecording, movem
         kw = _window(ka.get("TP", next(iter(ka.values())))[:, ji, ai], kinect_rec.nominal_rate_hz, normalise)
     gap = int(settings()["time_normalise"]["max_gap_frames"])
     return ({m: time_normalise(a, *kw, n, gap) for m, a in ka.items()}, time_normalise(va, *vw, n, gap))
+
+
+def calibrated_angles(kinect_rec: KinectRecording, methods, kmodel: dict, frame_calibration: str) -> dict:
+    """``<technique>_neutral`` -> (N, J, 3) degrees (xi, eta, zeta) on the episode's first still frames
+    (:func:`fusekin.kinematics.start_angles`); empty for ``none``, ValueError for ``mb`` (no static trial)."""
+    if frame_calibration not in ("none", "neutral"):
+        raise ValueError(f"UI-PRMD has no static trial: frame calibration none or neutral, not {frame_calibration!r}")
+    return {} if frame_calibration == "none" else {k: _xez(a, kmodel) for k, a in start_angles(
+        kinect_rec.joints, kinect_rec.nominal_rate_hz, methods, kmodel).items()}
 
 
 # ------------------------------------------------------------------------------------- validation
@@ -363,7 +376,7 @@ def aggregate_episodes(records, order: dict | None = None) -> list[dict]:
 
 
 def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: bool = False,
-                    normalise: str = "episode", methods=METHODS):
+                    normalise: str = "episode", methods=METHODS, frame_calibration: str = "none"):
     """Kinect (six techniques) vs Vicon joint angles over every UI-PRMD episode on disk.
 
     Parameters
@@ -376,6 +389,8 @@ def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: b
     normalise : {"episode", "detect"}
         See :func:`uiprmd_angles`; ``"detect"`` looks at the first active joint's primary angle.
     methods : sequence of str
+    frame_calibration : {"none", "neutral"}
+        See :func:`uiprmd_angles`: the calibrated techniques scored beside the raw ones.
 
     Returns
     -------
@@ -392,7 +407,7 @@ def validate_uiprmd(root, progress: Callable | None = None, include_incorrect: b
         progress(0, len(pairs))
     for k, p in enumerate(pairs):
         krec, vrec = read_uiprmd_kinect(p.kinect_path), read_uiprmd_vicon(p.vicon_path)
-        kin, vic = uiprmd_angles(krec, vrec, movement=p.movement, methods=methods, normalise=normalise)
+        kin, vic = uiprmd_angles(krec, vrec, p.movement, methods, 101, normalise, frame_calibration)
         ident = {"subject": p.subject, "movement": p.movement, "trial": p.episode}
         extra = {"correct": p.correct, "kinect_s": krec.n_frames / krec.nominal_rate_hz,
                  "vicon_s": vrec.n_frames / vrec.rate_hz}
@@ -414,7 +429,7 @@ def report_entries(aggregated) -> list[tuple[str, str, str]]:
             if (mv, j, primary_axis(mv, j)) in have]
 
 
-def uiprmd_report_markdown(aggregated, decimals: int | None = None) -> str:
+def uiprmd_report_markdown(aggregated, decimals: int | None = None, order: dict | None = None) -> str:
     """README tables: primary-axis Pearson r per technique at the knee, hip, shoulder and elbow.
 
     Only the joints each movement moves (:func:`report_entries`), each on its primary axis
@@ -427,6 +442,8 @@ def uiprmd_report_markdown(aggregated, decimals: int | None = None) -> str:
         :func:`aggregate_episodes` rows (``validate_uiprmd``'s second result).
     decimals : int, optional
         Default ``[score] decimals``.
+    order : dict, optional
+        The methods' column order; default ``[score]``'s.
 
     Returns
     -------
@@ -444,10 +461,10 @@ def uiprmd_report_markdown(aggregated, decimals: int | None = None) -> str:
     names = {k: v.get("name", k) for k, v in cfg["movement"].items()}
     kinds = list(dict.fromkeys(j.rsplit("_", 1)[0] for j in cfg["joints"]))
     decimals = int(settings()["score"]["decimals"] if decimals is None else decimals)
-    return uiprmd_markdown(aggregated, report_entries(aggregated), names, kinds, decimals, _order())
+    return uiprmd_markdown(aggregated, report_entries(aggregated), names, kinds, decimals, order or _order())
 
 
-def study(root, out=None, include_incorrect: bool = False, progress: Callable | None = None) -> str:
+def study(root, out=None, include_incorrect: bool = False, progress: Callable | None = None, frame_calibration="none"):
     """The README's UI-PRMD tables from the episodes on disk (``fusekin study uiprmd``).
 
     Parameters
@@ -460,20 +477,24 @@ def study(root, out=None, include_incorrect: bool = False, progress: Callable | 
         Score the incorrect repetitions too (:func:`validate_uiprmd`).
     progress : callable(done, total), optional
         Over episodes.
+    frame_calibration : {"none", "neutral"}
+        ``neutral``: each technique calibrated beside the raw one, and TP's medians raw and calibrated.
 
     Returns
     -------
     str
         :func:`uiprmd_report_markdown` of :func:`validate_uiprmd`.
     """
-    _, aggregated = validate_uiprmd(root, progress=progress, include_incorrect=include_incorrect)
-    md = uiprmd_report_markdown(aggregated)
+    records, aggregated = validate_uiprmd(root, progress, include_incorrect, frame_calibration=frame_calibration)
+    md = uiprmd_report_markdown(aggregated, order=calibrated_order(_order(), frame_calibration))
+    if frame_calibration != "none":
+        md += "\n" + uiprmd_median_markdown(records, report_entries(aggregated), ("TP", f"TP_{frame_calibration}"))
     if out is not None:
         with atomic_output(Path(out)) as fh:
             fh.write(md)
     return md
 
 
-__all__ = ["AXES", "CORRECT_DIR", "INCORRECT_DIR", "UiprmdPair", "aggregate_episodes", "episode_scores",
+__all__ = ["AXES", "CORRECT_DIR", "INCORRECT_DIR", "UiprmdPair", "aggregate_episodes", "calibrated_angles", "episode_scores",
            "pig_model", "primary_axis", "report_entries", "study", "uiprmd_angles", "uiprmd_models",
            "uiprmd_pairs", "uiprmd_report_markdown", "validate_uiprmd", "vicon_segment_frames"]
