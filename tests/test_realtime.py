@@ -25,7 +25,7 @@ from fusekin.io.session import read_session
 from fusekin.pipeline import SessionRun
 from fusekin.realtime import OnlineFuser, export_trial_mcap, replay, replay_mcap
 from fusekin.simulate.cohort import simulate_cohort
-from fusekin.skeleton import FLAG_PREDICTED
+from fusekin.skeleton import FLAG_PREDICTED, stack_frames
 from test_ukf import bone_lengths, make_streams
 
 
@@ -269,8 +269,10 @@ def test_export_a_session_trial_and_replay_it(session_root, tmp_path):
     s = read_session(session_root)
     run = SessionRun(s)
     trial = s.trials[0]
-    p = export_trial_mcap(run, trial, tmp_path / "trial.mcap")
+    # without the session's own estimates, the replay is the plain filter, to the bit
+    p = export_trial_mcap(run, trial, tmp_path / "trial.mcap", self_calibration=False)
     h = open_skeleton_mcap(p)
+    assert h.self_calibration == {}
     assert set(h.sensors) == set(s.kinects) and trial.id in h.source
     for k in h.sensors:
         np.testing.assert_array_equal(h.poses[k].R, run.alignment.poses[k].R)
@@ -344,3 +346,55 @@ def test_cli_export_and_replay(session_root, tmp_path, capsys):
             main(["replay", str(mc), "--out", str(tmp_path / "x.csv"), flag, "0"])
         assert exc.value.code == 2
     assert "must be between 0.001 and" in capsys.readouterr().err
+
+
+def test_the_replay_uses_the_sessions_own_estimates(session_root, tmp_path):
+    s = read_session(session_root)
+    run = SessionRun(s)
+    trial = s.trials[1]
+    p = export_trial_mcap(run, trial, tmp_path / "est.mcap")
+    h = open_skeleton_mcap(p)
+    info = run.combined(trial, "ukf").info
+    assert h.self_calibration["systematic"] is True
+    for i, k in enumerate(info["sensor_names"]):
+        np.testing.assert_allclose(h.self_calibration["sd_scale"][k], info["sd_scale"][i])
+    with_est = replay_mcap(p).skeleton
+    plain = replay_mcap(export_trial_mcap(run, trial, tmp_path / "plain.mcap", self_calibration=False)).skeleton
+    assert with_est.joints.shape == plain.joints.shape and not np.array_equal(with_est.joints, plain.joints)
+
+
+def test_online_systematic_estimate_removes_opposite_biases():
+    from test_systematic import biased_streams
+    from test_ukf import look_pose, skeleton
+    from fusekin.fusion.systematic import load_systematic_model
+    near, far = look_pose([1.8, 1.0, 1.0]), look_pose([3.4, -1.9, 1.0])
+    bias = np.array([0.03, -0.02, 0.015])
+    streams = biased_streams([bias, -bias], poses=(near, far))
+    poses = {sm.name: sm.pose for sm in streams}
+    msgs = sorted((t, sm.name, z, q) for sm in streams for t, z, q in zip(sm.t_ref, sm.joints, sm.state))
+
+    def run(systematic):
+        f = OnlineFuser([sm.name for sm in streams], poses, systematic=systematic)
+        out = [o for t, k, z, q in msgs for o in f.push(t, k, z, q)]
+        sk = stack_frames(out, {})
+        late = sk.t > 3.0                       # after the estimate has had its window
+        return np.sqrt(np.mean(np.sum((sk.joints[late] - skeleton(sk.t[late])) ** 2, axis=-1)))
+
+    plain, est = run(None), run(load_systematic_model())
+    assert plain > 0.012 and est < 0.6 * plain
+
+
+@pytest.mark.parametrize("scale,ok", [([1.0] * 25, True), ([1.0] * 24, False), ([0.0] * 25, False)],
+                         ids=["good", "short", "zero"])
+def test_self_calibration_record_round_trips_and_bad_values_are_refused(tmp_path, scale, ok):
+    sensors, poses = synthetic_mcap(tmp_path / "s.mcap", duration=0.3)
+    p = tmp_path / "sc.mcap"
+    write_skeleton_mcap(p, sensors, poses, bone_lengths(),
+                        self_calibration={"systematic": True, "sd_scale": {sensors[0].name: scale}})
+    if ok:
+        h = open_skeleton_mcap(p)
+        assert h.self_calibration["systematic"] is True
+        np.testing.assert_array_equal(h.self_calibration["sd_scale"][sensors[0].name], scale)
+    else:
+        with pytest.raises(FormatError, match="sc.mcap.*sd_scale"):
+            open_skeleton_mcap(p)

@@ -29,12 +29,14 @@ import numpy as np
 
 from fusekin.align.offsets import OnlineOffsets, offsets_from_dict, offsets_to_dict
 from fusekin.errors import FormatError
+from fusekin.fusion.systematic import load_systematic_model
+from fusekin.fusion.systematic_online import OnlineSystematic, online_model
 from fusekin.fusion.ukf import FusionParams, Measurement, Tick, load_params, make_model, step
 from fusekin.geometry import RigidTransform
 from fusekin.io.common import LIMITS
 from fusekin.io.mcap import (CALIBRATION_RECORD, SensorStream, iter_skeleton_messages, open_skeleton_mcap,
                              write_skeleton_mcap)
-from fusekin.recording import mask_untracked
+from fusekin.recording import TRACKED, mask_untracked
 from fusekin.skeleton import FLAG_PREDICTED, Skeleton, SkeletonFrame, stack_frames
 
 
@@ -56,6 +58,12 @@ class OnlineFuser:
     offsets : dict, optional
         ``sensor -> fusekin.align.offsets.JointOffsets``: calibrations to remove from that sensor's frames
         (built from its Tracked and Inferred joints) before the filter sees them.
+    sd_scale : dict, optional
+        ``sensor -> (25,)``: the session's measured shares of the noise (:mod:`fusekin.fusion.selfcal`).
+    systematic : fusekin.fusion.systematic.SystematicModel, optional
+        Estimate each sensor's systematic error causally and remove it from its frames
+        (:class:`fusekin.fusion.systematic_online.OnlineSystematic`); None: the plain filter, whose
+        output equals ``fuse_streams(..., smooth=False)`` to the bit.
 
     Notes
     -----
@@ -68,14 +76,23 @@ class OnlineFuser:
     """
 
     def __init__(self, sensors, poses: dict[str, RigidTransform], bone_lengths=None,
-                 params: FusionParams | None = None, rate_hz: float = 30.0, offsets: dict | None = None):
+                 params: FusionParams | None = None, rate_hz: float = 30.0, offsets: dict | None = None,
+                 sd_scale: dict | None = None, systematic=None):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         params = params or load_params()
         self.sensors = tuple(sensors)
         self.correct = {s: OnlineOffsets(o) for s, o in (offsets or {}).items()}
         self.index = {s: i for i, s in enumerate(self.sensors)}
-        self.model = make_model([poses[s] for s in self.sensors], bone_lengths, params, track_lag=False)
+        scale = None
+        if sd_scale:
+            scale = np.ones((len(self.sensors), 25))
+            for k, v in sd_scale.items():
+                scale[self.index[k]] = v
+        self.model = make_model([poses[s] for s in self.sensors], bone_lengths, params, track_lag=False,
+                                sd_scale=scale)
+        self.systematic = (None if systematic is None or len(self.sensors) < 2 else
+                           OnlineSystematic(self.model.t_cam, 25, systematic))
         self.period = 1.0 / rate_hz
         self.state = None
         self.t0 = None          # time of the first output tick (the first usable frame)
@@ -117,6 +134,8 @@ class OnlineFuser:
         if sensor in self.correct:
             state = np.asarray(state)
             joints = self.correct[sensor].apply(joints, mask_untracked(joints, state))
+        if self.systematic is not None and self.state is not None:
+            joints = self._without_systematic(float(t), s, joints, np.asarray(state))
         out = []
         if self.t0 is not None:
             while self._next_tick() < t:
@@ -132,6 +151,17 @@ class OnlineFuser:
             self.gated[s] += info.gated
             self.late += int(info.late)
         return out
+
+    def _without_systematic(self, t: float, s: int, joints: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """This frame with the sensor's current systematic-error estimate removed, after letting the frame
+        inform the estimate (its residuals against the filter's estimate predicted to ``t``)."""
+        x = self.state.x
+        est = x[:, :3] + max(t - self.state.t, 0.0) * x[:, 3:]
+        R, tc = self.model.R_cam[s], self.model.t_cam[s]
+        z_lab = joints @ R.T + tc
+        informative = (state == TRACKED) & ~self.state.occluded[s]
+        self.systematic.observe(s, t, z_lab, informative, est)
+        return joints - self.systematic.biases(t, est)[s] @ R
 
     def flush(self, t_end: float) -> list[SkeletonFrame]:
         """The outputs due up to and including ``t_end`` (the end of the stream)."""
@@ -249,7 +279,10 @@ def replay_mcap(path, speed: float | None = None, params: FusionParams | None = 
         offsets = {s: offsets_from_dict(d) for s, d in header.joint_offsets.items()}
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"{CALIBRATION_RECORD}: malformed joint_offsets ({exc})") from None
-    fuser = OnlineFuser(header.sensors, header.poses, header.bone_lengths, params, rate_hz, offsets)
+    sc = header.self_calibration or {}
+    systematic = online_model(load_systematic_model()) if sc.get("systematic") else None
+    fuser = OnlineFuser(header.sensors, header.poses, header.bone_lengths, params, rate_hz, offsets,
+                        sd_scale=sc.get("sd_scale"), systematic=systematic)
     return replay(_bounded_ticks(iter_skeleton_messages(path, header), rate_hz, path), fuser, speed, sink, status)
 
 
@@ -268,7 +301,7 @@ def _bounded_ticks(messages, rate_hz: float, path):
         raise FormatError(path, "holds no skeleton frame: nothing to replay")
 
 
-def export_trial_mcap(run, trial, path, corrected: bool = True):
+def export_trial_mcap(run, trial, path, corrected: bool = True, self_calibration: bool = True):
     """Write one trial of a session as the skeleton stream a live recording would have given: every
     aligned Kinect's frames on the trial's common clock (the reference clock through the session's clock
     alignment), the sensors' poses and the static-trial bone lengths in the calibration record.
@@ -282,6 +315,10 @@ def export_trial_mcap(run, trial, path, corrected: bool = True):
         Write the joints with the session's joint-offset calibration removed (the default: what the
         offline pipeline fuses), or as the sensors reported them, with the calibration in the stream's
         record so that the online fuser removes it frame by frame (as it would for a live stream).
+    self_calibration : bool
+        Fuse the trial offline first and write the session's own estimates into the record (each
+        sensor's share of the noise, and that the systematic error is to be estimated), which the
+        replay then uses (:func:`replay_mcap`).
 
     Returns
     -------
@@ -311,4 +348,16 @@ def export_trial_mcap(run, trial, path, corrected: bool = True):
                                source=f"session {session.subject}, trial {trial.id}; joints "
                                       + ("with the joint-offset calibration removed" if corrected
                                          else "as reported" + (", calibration in this record" if offsets else "")),
-                               joint_offsets=offsets)
+                               joint_offsets=offsets,
+                               self_calibration=_session_estimates(run, trial) if self_calibration else None)
+
+
+def _session_estimates(run, trial) -> dict | None:
+    """The offline fusion's own estimates for the trial, as the record's ``self_calibration``."""
+    info = run.combined(trial, "ukf").info
+    if info.get("sd_scale") is None and "systematic_rms_m" not in info:
+        return None
+    names = info["sensor_names"]
+    scale = info.get("sd_scale")
+    return {"systematic": "systematic_rms_m" in info,
+            "sd_scale": {} if scale is None else {k: scale[i] for i, k in enumerate(names)}}

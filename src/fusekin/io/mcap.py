@@ -14,7 +14,9 @@ writes and reads it. fusekin's layout (an extension of the data contract, docume
   sensors' poses (``p_lab = R @ p_cam + t``), the static-trial bone lengths (or null), the space the
   poses lead to (``"lab"`` or a sensor's camera space), ``time_origin_s``, the source, and optionally
   ``joint_offsets``: per sensor the joint-offset calibration still to be removed from its frames
-  (:func:`fusekin.align.offsets.offsets_to_dict`; absent when the frames are already corrected).
+  (:func:`fusekin.align.offsets.offsets_to_dict`; absent when the frames are already corrected), and
+  optionally ``self_calibration``: the session's own estimates for the online fuser,
+  ``{"systematic": true|false, "sd_scale": {sensor: 25 numbers}}`` (:mod:`fusekin.fusion.selfcal`).
 
 JSON keeps the files readable by any MCAP tool (Foxglove shows them as they are); a frame is about
 1.3 kB before the chunk compression (zstd).
@@ -110,6 +112,8 @@ class SkeletonFile:
         Skeleton messages in the file (from its summary; -1 if it has none).
     joint_offsets : dict
         ``sensor -> dict`` of the calibration record's ``joint_offsets`` (plain lists; empty if none).
+    self_calibration : dict
+        ``{"systematic": bool, "sd_scale": {sensor: ndarray (25,)}}`` from the record (empty if none).
     """
 
     path: Path
@@ -121,6 +125,7 @@ class SkeletonFile:
     source: str
     n_messages: int
     joint_offsets: dict
+    self_calibration: dict = None
 
 
 def _nulls(x):
@@ -141,7 +146,8 @@ def _frame_json(device_time: float, joints: np.ndarray, state: np.ndarray) -> by
 
 
 def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: str = "lab",
-                        source: str = "", joint_offsets: dict | None = None) -> Path:
+                        source: str = "", joint_offsets: dict | None = None,
+                        self_calibration: dict | None = None) -> Path:
     """Write Kinect streams as one MCAP file (the layout of the module docstring), atomically.
 
     Parameters
@@ -158,6 +164,9 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
     joint_offsets : dict, optional
         ``sensor -> dict`` of nested lists (:func:`fusekin.align.offsets.offsets_to_dict`; NaN written as
         null) of calibrations the reader should still apply to the frames.
+    self_calibration : dict, optional
+        ``{"systematic": bool, "sd_scale": {sensor: (25,)}}``: the session's estimates for the online
+        fuser (:class:`fusekin.realtime.OnlineFuser`).
 
     Returns
     -------
@@ -193,6 +202,10 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
     }
     if joint_offsets:
         cal["joint_offsets"] = joint_offsets
+    if self_calibration:
+        cal["self_calibration"] = {
+            "systematic": bool(self_calibration.get("systematic", False)),
+            "sd_scale": {k: np.asarray(v, float).tolist() for k, v in (self_calibration.get("sd_scale") or {}).items()}}
     # messages of all channels in log-time order (stable: at equal times the stream order), as a
     # recorder would have written them
     chan = np.concatenate([np.full(len(t), i) for i, t in enumerate(times)]) if times else np.zeros(0, int)
@@ -315,7 +328,24 @@ def open_skeleton_mcap(path) -> SkeletonFile:
         raise FormatError(path, f"{CALIBRATION_RECORD}: joint_offsets must map sensors with a pose "
                                 "to their calibration")
     return SkeletonFile(path, tuple(sensors), poses, bone_lengths, str(cal.get("space", "lab")), origin,
-                        str(cal.get("source", "")), n, offsets)
+                        str(cal.get("source", "")), n, offsets, _self_calibration(path, cal, poses))
+
+
+def _self_calibration(path, cal: dict, poses: dict) -> dict:
+    """The record's ``self_calibration``, checked: per sensor with a pose 25 positive finite sd multipliers."""
+    sc = cal.get("self_calibration")
+    if sc is None:
+        return {}
+    try:
+        scale = {str(k): np.array(v, float) for k, v in dict(sc.get("sd_scale") or {}).items()}
+        systematic = bool(sc.get("systematic", False))
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"{CALIBRATION_RECORD}: malformed self_calibration ({exc})") from None
+    for k, v in scale.items():
+        if k not in poses or v.shape != (N_JOINTS,) or not (np.isfinite(v).all() and (v > 0).all()):
+            raise FormatError(path, f"{CALIBRATION_RECORD}: self_calibration sd_scale of {k!r} must be "
+                                    f"{N_JOINTS} positive numbers for a sensor with a pose")
+    return {"systematic": systematic, "sd_scale": scale}
 
 
 def _check_calibration_numbers(path, origin: float, bone_lengths) -> None:
