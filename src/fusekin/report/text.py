@@ -134,7 +134,8 @@ def self_calibration_notes(info: dict) -> list[str]:
             return ", ".join(f"{g} {1000 * float(d[g][i]):.1f}" for g in km.groups if np.isfinite(d[g][i]))
         share = ""
         if scale is not None:
-            share = "; noise sd x" + ", ".join(f"{g} {float(np.mean(scale[i][idx])):.2f}" for g, idx in km.groups.items())
+            share = "; noise sd multiplier " + ", ".join(f"{g} {float(np.mean(scale[i][idx])):.2f}"
+                                                         for g, idx in km.groups.items())
         lines.append(f"{k}: self-calibration: systematic error removed (RMS 3-D, mm) {per_group(rms)}; "
                      f"jitter measured (sd per axis, mm) {per_group(jit)}{share}")
     return lines
