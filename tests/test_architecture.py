@@ -33,6 +33,8 @@ ROOMS = {
     "fusekin.report": "report",
     "fusekin.simulate": "simulate",
     "fusekin.pipeline": "pipeline",
+    "fusekin.pipeline_sd": "pipeline",
+    "fusekin.angle_sd": "angles",
     "fusekin.realtime": "realtime",
     "fusekin.studies": "studies",
     "fusekin.validate": "application",

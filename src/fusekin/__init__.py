@@ -148,6 +148,9 @@ class Angles:
         Joint -> scipy intrinsic sequence over the segment columns [eta zeta xi] (``"ZXY"``: xi, eta, zeta).
     axes : dict
         Joint -> the three axis names, in rotation order.
+    sd : dict
+        Method -> (N, 10, 3) degrees, the 1-sigma uncertainty of ``values[method]`` (the techniques,
+        with ``trial_angles(..., with_sd=True)``: :mod:`fusekin.pipeline_sd`); empty without it.
     """
 
     t: np.ndarray
@@ -161,6 +164,7 @@ class Angles:
     rate_hz: float
     units: str = "deg"
     comments: tuple = ()
+    sd: dict = field(default_factory=dict)
 
     @property
     def methods(self) -> list[str]:
@@ -171,12 +175,19 @@ class Angles:
         return self.values[method][:, self.joints.index(joint)]
 
     def table(self) -> tuple[list[str], np.ndarray]:
-        """``angles.csv`` columns (``<joint>:<method>:<axis>``) and the (N, C) array in that order."""
+        """``angles.csv`` columns (``<joint>:<method>:<axis>``) and the (N, C) array in that order; then,
+        where ``sd`` has methods, their ``<joint>:<method>:<axis>_sd`` columns in the same order, after
+        all the angle columns (so the angle columns keep their places)."""
         import numpy as np
 
         cols = [f"{j}:{m}:{a}" for j in self.joints for m in self.values for a in self.axes[j]]
         arr = np.stack([self.values[m] for m in self.values], axis=2)        # (N, J, M, 3)
-        return cols, arr.reshape(arr.shape[0], -1)
+        arr = arr.reshape(arr.shape[0], -1)
+        if self.sd:
+            cols += [f"{j}:{m}:{a}_sd" for j in self.joints for m in self.sd for a in self.axes[j]]
+            sd = np.stack([self.sd[m] for m in self.sd], axis=2)
+            arr = np.concatenate([arr, sd.reshape(sd.shape[0], -1)], axis=1)
+        return cols, arr
 
 
 def _rate(t) -> float:
@@ -203,20 +214,26 @@ def fuse_trial(run, trial, fusion: str = "ukf", filter_name: str = "wavelet") ->
                            f"space: {space}; clock: reference", *trial_notes(run.alignment, tr, sk)))
 
 
-def trial_angles(run, trial, fusion: str = "select", continuous: bool = False, filter_name: str = "wavelet") -> Angles:
+def trial_angles(run, trial, fusion: str = "select", continuous: bool = False, filter_name: str = "wavelet",
+                 with_sd: bool = False) -> Angles:
     """Joint angles of one trial: marker reference (``MB``), the six techniques (and ``SDK``), after
-    combining the Kinects by ``fusion``."""
+    combining the Kinects by ``fusion``; with ``with_sd`` each technique's angles also get their 1-sigma
+    uncertainty (``Angles.sd``, :mod:`fusekin.pipeline_sd`; the ``_sd`` columns of ``angles.csv``)."""
     from fusekin.angles import DEFAULT_SEQUENCE, angle_axes
     from fusekin.report.text import trial_notes
 
     tr = run.trial(trial)
     ta = run.angles(tr, fusion, continuous=continuous, filter_name=filter_name)
+    sd = {}
+    if with_sd:
+        from fusekin.pipeline_sd import session_angle_sd
+        sd = session_angle_sd(run, tr, fusion, ta, continuous, filter_name)
     joints = tuple(ta.model["joint"])
     seqs = {j: ta.model["joint"][j].get("euler", DEFAULT_SEQUENCE) for j in joints}
     return Angles(ta.t, ta.angles, joints, seqs, {j: angle_axes(s) for j, s in seqs.items()}, tr.id, fusion,
                   "reference" if run.session.reference else "first Kinect", _rate(ta.t),
                   comments=(f"fusekin angles: session {run.session.subject}, trial {tr.id}, fusion {fusion}",
-                            *trial_notes(run.alignment, tr, ta.combined)))
+                            *trial_notes(run.alignment, tr, ta.combined)), sd=sd)
 
 
 def write(result, path) -> Path:

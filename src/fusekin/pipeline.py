@@ -191,6 +191,7 @@ def _combine_ukf(alignment, trial, recs, present, t_out, bone_lengths) -> Skelet
     # systematic offset common to the sensors (fusekin.align.offsets.uncalibrated_sd)
     sys_sd = uncalibrated_sd(alignment.offsets[k] for k in present if k in alignment.offsets)
     return Skeleton(fused.t, fused.joints, sd=np.sqrt(fused.sd ** 2 + sys_sd ** 2), flags=fused.flags,
+                    cov=fused.cov + sys_sd[:, None, None] ** 2 * np.eye(3),
                     info={"sensors": present, **fused.info, "systematic_sd_m": sys_sd})
 
 
@@ -247,8 +248,14 @@ def kinect_angles(combined: Skeleton, t_eval: np.ndarray, methods=TECHNIQUES, co
     """Joint angles of each technique from a combined skeleton, resampled (cubic, joints first as the
     study did) onto ``t_eval``: method -> (len(t_eval), 10, 3) degrees. The techniques are applied in
     :func:`technique_space` of the lab's ``vertical`` axis."""
-    joints = resample_cubic(combined.t, combined.joints, t_eval) @ technique_space(vertical).T
-    return {m: joint_angles(kinect_segment_frames(joints, m, continuous=continuous)[0], model) for m in methods}
+    joints = resample_cubic(combined.t, combined.joints, t_eval)
+    return {m: technique_angles_of(m, continuous, vertical, model)(joints) for m in methods}
+
+
+def technique_angles_of(method: str, continuous: bool = False, vertical: str = "z", model: dict | None = None):
+    """:func:`kinect_angles`' path of one technique: lab joints (N, 25, 3) m -> angles (N, 10, 3) deg."""
+    space = technique_space(vertical).T
+    return lambda j: joint_angles(kinect_segment_frames(j @ space, method, continuous=continuous)[0], model)
 
 
 def sdk_angles(rec: KinectRecording, clock, t_eval, model: dict | None = None) -> np.ndarray | None:
@@ -489,5 +496,5 @@ def _fuse_mcap_streams(path: Path, header, recs: dict) -> Skeleton:
 
 __all__ = ["FILTERS", "FUSIONS", "SessionRun", "TECHNIQUES", "TrialAngles", "bone_lengths_from_static", "calibration_for",
            "combine", "fuse_file", "is_fusion", "is_recording_file", "kinect_angles", "primary_of",
-           "read_and_align", "read_trial", "read_trials", "reference_angles", "trial_angles",
-           "trial_times"]
+           "read_and_align", "read_trial", "read_trials", "reference_angles", "technique_angles_of",
+           "trial_angles", "trial_times"]

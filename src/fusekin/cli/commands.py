@@ -116,7 +116,7 @@ def _cmd_angles(args) -> int:
         _say(args, fusekin.write(ang, path))
 
     return _each_trial(args, "angles", lambda run, tr: fusekin.trial_angles(
-        run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter), write)
+        run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter, with_sd=not args.no_sd), write)
 
 
 def _say(args, text) -> None:

@@ -158,6 +158,9 @@ def _add_angles(sub, shared) -> None:
                      .replace(", .c3d or .trc (not for angles)", " or .c3d (angle points, docs/formats.md)"))
     own.add_argument("--format", choices=("csv", "c3d"), help="with --trial all: the kind of file per trial "
                                                               "(default csv)")
+    own.add_argument("--no-sd", action="store_true",
+                     help="leave out the <joint>:<method>:<axis>_sd columns (each technique angle's 1-sigma "
+                          "uncertainty, deg; computing them takes a few seconds per trial)")
     _command(sub, "angles", _cmd_angles, [shared.session, shared.trial, own, shared.filter, shared.quiet],
              help="joint angles of the marker reference and the six techniques (angles.csv)",
              description="Align the session's Kinects (static trial), combine them, build segment frames with "

@@ -94,6 +94,9 @@ FUSED_UNITS = ("units: time_s s; <Joint>_x, _y, _z m; <Joint>_sd m (1-sigma posi
                "empty without one); docs/formats.md")
 ANGLES_UNITS = ("units: time_s s; angles deg, raw (no sign flips); columns <joint>:<method>:<axis> give the "
                 "segment axis of the 1st, 2nd and 3rd rotation; docs/formats.md")
+ANGLES_SD = ("sd: columns <joint>:<method>:<axis>_sd, after all the angle columns, are the 1-sigma uncertainty "
+             "of that angle, deg (the fusion's joint covariance through the unscented transform); docs/formats.md")
+SD_SUFFIX = "_sd"
 
 
 def sequence_comment(joint_sequences: dict) -> str:
@@ -164,7 +167,8 @@ def write_angles(path, t, angles, columns, comments=(), sequences: dict | None =
         Joint -> (sequence, axes), for the comment line :func:`sequence_comment` and the C3D parameter
         ``FUSEKIN:SEQUENCES``.
 
-    C3D: one angle point per joint and method, labelled ``<joint>_<method>`` (``knee_r_TP``: C3D tools
+    CSV: ``_sd`` columns (after the angles) add the comment line ``ANGLES_SD``. C3D: the angles only (no
+    ``_sd``), one angle point per joint and method, labelled ``<joint>_<method>`` (``knee_r_TP``: C3D tools
     read a colon as a subject prefix), components = the 1st, 2nd and 3rd rotation, listed in
     ``POINT:ANGLES``. TRC holds markers only and is refused.
 
@@ -175,12 +179,16 @@ def write_angles(path, t, angles, columns, comments=(), sequences: dict | None =
     """
     kind = export_kind(path)
     seq_line = [sequence_comment(sequences)] if sequences else []
+    is_sd = [c.endswith(SD_SUFFIX) for c in columns]
     if kind == "csv":
-        return write_angles_csv(path, t, angles, columns, [*comments, ANGLES_UNITS, *seq_line])
+        return write_angles_csv(path, t, angles, columns,
+                                [*comments, ANGLES_UNITS, *seq_line, *([ANGLES_SD] if any(is_sd) else [])])
     if kind == "trc":
         raise FormatError(path, "a TRC file holds marker positions, not angles: write angles as .c3d or .csv")
     from fusekin.io.c3d import write_c3d
-    a = np.asarray(angles, float)
+    # the C3D carries the angles only: an angle point has no place for its sd
+    columns = [c for c, sd in zip(columns, is_sd) if not sd]
+    a = np.asarray(angles, float)[:, [i for i, sd in enumerate(is_sd) if not sd]]
     labels = [c.rsplit(":", 1)[0].replace(":", "_") for c in columns[::3]]
     pts = {lab: a[:, 3 * i:3 * i + 3] for i, lab in enumerate(labels)}
     return write_c3d(path, t, {}, angles=pts, meta={"content": "joint angles", **(meta or {}),
