@@ -91,7 +91,9 @@ def fusion_cov(run: SessionRun, trial, fusion: str, combined: Skeleton, filter_n
     # the same corrected joints as combine() used (the covariance depends on the measured depth)
     covs = np.stack([measurement_cov(al.corrected(k, recs[k]), al.poses[k], al.clocks[(trial.id, k)], t_out,
                                      noise) for k in sensors])
-    sys_var = uncalibrated_sd(al.offsets[k] for k in sensors if k in al.offsets)[:, None, None] ** 2 * np.eye(3)
+    # the systematic term as ukf's: from the offsets of every sensor aligned in the trial
+    present = [k for k in run.session.kinects if (trial.id, k) in al.clocks and k in al.offsets]
+    sys_var = uncalibrated_sd(al.offsets[k] for k in present)[:, None, None] ** 2 * np.eye(3)
     if fusion.startswith("single:"):
         return covs[0] + sys_var
     cands = _each_on_grid({**recs, **{k: al.corrected(k, recs[k]) for k in sensors}}, al, trial, sensors, t_out,

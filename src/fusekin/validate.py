@@ -19,6 +19,7 @@ from fusekin.io.output_paths import atomic_output
 from fusekin.io.session import read_session
 from fusekin.models import body_model, body_model_for, joint_names, movements, settings
 from fusekin.pipeline import SessionRun, TrialAngles, primary_of
+from fusekin.pipeline_sd import session_angle_sd
 from fusekin.preprocess import detect_movement, time_normalise
 from fusekin.report.figures import plot_curves
 from fusekin.report.tables import movement_markdown, records_csv, table1_csv, validation_summary_markdown
@@ -33,8 +34,10 @@ def joint_axes(joint: str, model: dict | None = None) -> tuple[str, ...]:
     return angle_axes(model["joint"][joint].get("euler", "ZXY"))
 
 
-def trial_scores(ta: TrialAngles, subject: str, trial, rate_hz: float) -> tuple[list[dict], dict]:
-    """Scores and normalised curves of one trial.
+def trial_scores(ta: TrialAngles, subject: str, trial, rate_hz: float, sd: dict | None = None
+                 ) -> tuple[list[dict], dict]:
+    """Scores and normalised curves of one trial (and, given the angles' ``sd``, method -> (N, 10, 3)
+    deg, their time-normalised curves as ``curves["sd"]``, method -> (101, 10, 3)).
 
     Returns
     -------
@@ -74,6 +77,8 @@ def trial_scores(ta: TrialAngles, subject: str, trial, rate_hz: float) -> tuple[
                 records.append({"subject": subject, "movement": trial.movement, "trial": trial.id,
                                 "joint": jn, "method": m, "axis": an,
                                 "r": float(r[jj, aa]), "rmse": float(e[jj, aa])})
+    if sd:
+        curves["sd"] = {m: time_normalise(v, start, stop, max_gap_frames=gap) for m, v in sd.items()}
     return records, curves
 
 
@@ -86,9 +91,11 @@ class SessionResult:
     alignment: dict = field(default_factory=dict)
 
 
-def validate_session(path, fusions=("select",), progress=None, filter_name: str = "wavelet") -> SessionResult:
+def validate_session(path, fusions=("select",), progress=None, filter_name: str = "wavelet",
+                     with_sd: bool = True) -> SessionResult:
     """Validate every trial of one session with each fusion method. A failed trial is recorded in
-    ``failures`` and the others go on; a session that cannot be aligned raises."""
+    ``failures`` and the others go on; a session that cannot be aligned raises. ``with_sd``: the
+    techniques' angle sd (:mod:`fusekin.pipeline_sd`) for the figures' uncertainty band."""
     session = read_session(path)
     run = SessionRun(session)
     out = SessionResult(session.subject, alignment=run.alignment.report())
@@ -100,7 +107,8 @@ def validate_session(path, fusions=("select",), progress=None, filter_name: str 
             try:
                 ta = run.angles(trial, fusion, filter_name=filter_name)
                 rate = run.recs(trial)[ref].rate_hz if ref in run.recs(trial) else 30.0
-                recs, curves = trial_scores(ta, session.subject, trial, rate)
+                sd = session_angle_sd(run, trial, fusion, ta, filter_name=filter_name) if with_sd else None
+                recs, curves = trial_scores(ta, session.subject, trial, rate, sd)
                 out.records.setdefault(fusion, []).extend(recs)
                 out.curves.setdefault((fusion, trial.movement), []).append(curves)
             except (FormatError, AlignmentError, ValueError) as exc:
@@ -158,8 +166,10 @@ def _primary_curves(curves: list[dict], movement: str) -> tuple[dict, str]:
     pj = tr["joint"]
     j = joint_names().index(pj)
     a = joint_axes(pj, body_model_for(movement)).index(tr["primary_axis"])
-    per_method = {m: np.stack([c[m][:, j, a] for c in curves if m in c]) for m in curves[0]}
-    return per_method, f"{pj} {tr['primary_axis']}"
+    per_method = {m: np.stack([c[m][:, j, a] for c in curves if m in c]) for m in curves[0] if m != "sd"}
+    sd = {m: np.stack([c["sd"][m][:, j, a] for c in curves if m in c.get("sd", {})])
+          for m in curves[0].get("sd", {})}
+    return per_method, f"{pj} {tr['primary_axis']}", sd
 
 
 def _write_fusion(out_dir: Path, fusion: str, results, order: dict, decimals: int):
@@ -181,9 +191,9 @@ def _write_fusion(out_dir: Path, fusion: str, results, order: dict, decimals: in
         _write(files[-1], table1_csv(agg, mv, "r", order))
         curves = [c for res in results if res for c in res.curves.get((fusion, mv), [])]
         if curves:
-            per_method, what = _primary_curves(curves, mv)
+            per_method, what, sd = _primary_curves(curves, mv)
             files.append(out_dir / f"curves_{tag}_{mv}.png")
-            plot_curves(per_method, f"{mv} ({fusion}): {what}", files[-1])
+            plot_curves(per_method, f"{mv} ({fusion}): {what}", files[-1], sd=sd)
     return agg, tables, files
 
 
