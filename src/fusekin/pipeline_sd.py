@@ -113,7 +113,8 @@ def fusion_cov(run: SessionRun, trial, fusion: str, combined: Skeleton, filter_n
 
 
 def trial_angle_sd(run: SessionRun, trial, fusion: str, t_eval, combined: Skeleton, methods=TECHNIQUES,
-                   continuous: bool = False, filter_name: str = "wavelet", model: dict | None = None) -> dict:
+                   continuous: bool = False, filter_name: str = "wavelet", model: dict | None = None,
+                   cov=None) -> dict:
     """The sd of every technique's angles of one trial: method -> (len(t_eval), 10, 3) degrees.
 
     Parameters
@@ -130,9 +131,11 @@ def trial_angle_sd(run: SessionRun, trial, fusion: str, t_eval, combined: Skelet
         Techniques (``TP HH EB SP SF PM``).
     continuous, model
         As for the angles (:func:`fusekin.pipeline.kinect_angles`).
+    cov : ndarray, shape (K, 25, 3, 3), optional
+        The joint covariance to propagate instead of the fusion's (:func:`fusion_cov`), m^2.
     """
     trial = run.trial(trial)
-    cov = fusion_cov(run, trial, fusion, combined, filter_name)
+    cov = fusion_cov(run, trial, fusion, combined, filter_name) if cov is None else cov
     vertical = run.session.vertical if run.alignment.frame == "lab" else "y"
     out = {}
     for m in methods:
