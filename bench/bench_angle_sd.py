@@ -77,12 +77,18 @@ def add(acc: dict, c: dict) -> None:
         acc[k] = acc.get(k, 0) + v
 
 
-def error_correlation(run: SessionRun, path: Path, trial, fusion: str) -> tuple[float, int]:
+def position_diagnostics(run: SessionRun, path: Path, trial, fusion: str) -> dict:
     """Sum of per-coordinate Pearson correlations between the position errors of each segment's two
-    axis joints (``kinect_axis``), and their count: what the joint-independence assumption ignores."""
+    axis joints (``kinect_axis``) and their count (what the joint-independence assumption ignores), and,
+    where the fusion has an ``sd`` (ukf), the per-coordinate position errors within 2 sd and their count
+    (bench_accuracy's coverage, here on this bench's trials)."""
     comb = run.combined(trial, fusion)
     truth = load_trial_truth(path, trial.id)
     e = comb.joints - interp_linear(comb.t, truth["t"], truth["joints"].astype(float))
+    pos = {}
+    if comb.sd is not None:
+        ok = np.isfinite(e) & np.isfinite(comb.sd)[..., None]
+        pos = {"pos_within": int((np.abs(e) <= 2 * comb.sd[..., None])[ok].sum()), "pos_n": int(ok.sum())}
     km = kinect_model()
     total, n = 0.0, 0
     for seg in body_model_for(trial.movement)["segment"].values():
@@ -92,7 +98,7 @@ def error_correlation(run: SessionRun, path: Path, trial, fusion: str) -> tuple[
             if ok.sum() > 10:
                 total += float(np.corrcoef(e[ok, a, k], e[ok, b, k])[0, 1])
                 n += 1
-    return total, n
+    return {"r": total, "nr": n, **pos}
 
 
 def evaluate(sessions, n_trials, fusions, methods, systematic: bool = True, log=print) -> dict:
@@ -113,8 +119,7 @@ def evaluate(sessions, n_trials, fusions, methods, systematic: bool = True, log=
             sec = [k for k in range(3) if k != a]
             for fusion in fusions:
                 t1 = time.perf_counter()
-                r, nr = error_correlation(run, path, tr, fusion)
-                add(acc.setdefault((fusion, "-", "error correlation"), {}), {"r": r, "nr": nr})
+                add(acc.setdefault((fusion, "-", "error correlation"), {}), position_diagnostics(run, path, tr, fusion))
                 for m, (err, sd) in trial_errors(run, path, tr, fusion, methods, systematic).items():
                     for group, e, s in (("primary", err[:, j, a], sd[:, j, a]),
                                         ("secondary", err[:, j, sec], sd[:, j, sec]), ("all", err, sd)):
@@ -130,7 +135,8 @@ def summary(acc: dict) -> dict:
     out = {}
     for (fusion, m, group), c in acc.items():
         if group == "error correlation":
-            out[f"{fusion} {group}"] = {"mean_r": c["r"] / max(c["nr"], 1), "n": c["nr"]}
+            out[f"{fusion} {group}"] = {"mean_r": c["r"] / max(c["nr"], 1), "n": c["nr"],
+                                        "position_coverage_2sd": c["pos_within"] / c["pos_n"] if c.get("pos_n") else None}
         elif c["n"]:
             out[f"{fusion} {m} {group}"] = {"coverage_2sd": c["within"] / c["n"], "n": c["n"],
                                             "rms_err_over_sd": float(np.sqrt(c["z2"] / c["n"])),
@@ -151,6 +157,9 @@ def print_summary(res: dict) -> None:
         if "mean_r" in v:
             print(f"\n{k}: mean Pearson r {v['mean_r']:.2f} between the position errors of each segment's two "
                   f"axis joints ({v['n']} segment-coordinate pairs; 0 if the joints were independent)")
+            if v["position_coverage_2sd"] is not None:
+                print(f"  position errors within 2 sd (per coordinate, all joints): "
+                      f"{100 * v['position_coverage_2sd']:.1f} %")
     print("\nbar (ukf TP, primary and secondary axes, 90-98 %):")
     for g in ("primary", "secondary"):
         v = res.get(f"ukf TP {g}")
