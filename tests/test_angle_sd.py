@@ -205,11 +205,9 @@ def test_curve_figure_draws_the_sd_band():
     plt.close(fig)
 
 
-def test_cli_angles_writes_the_sd_by_default_and_no_sd_leaves_the_old_file(tmp_path):
-    from fusekin.cli import build_parser, main
-    args = ["angles", str(EXAMPLE), "--trial", "shoulder_abduction_r_1", "--fusion", "ukf", "--quiet"]
-    assert build_parser().parse_args([*args, "--out", "x.csv"]).no_sd is False
-    assert main([*args, "--no-sd", "--out", str(tmp_path / "a.csv")]) == 0
-    out = read_output(tmp_path / "a.csv")
-    assert out["columns"] and not any(c.endswith("_sd") for c in out["columns"])
-    assert not any(c.startswith("sd: ") for c in out["comments"])
+def test_cli_angles_writes_the_sd_by_default_and_no_sd_leaves_it_out():
+    # the bytes of both against the Python API: tests/test_api.py
+    from fusekin.cli import build_parser
+    args = ["angles", str(EXAMPLE), "--trial", "shoulder_abduction_r_1", "--out", "x.csv"]
+    assert build_parser().parse_args(args).no_sd is False
+    assert build_parser().parse_args([*args, "--no-sd"]).no_sd is True

@@ -75,9 +75,13 @@ def test_api_write_gives_the_command_line_bytes(run, tmp_path, capsys):
     fusekin.write(fusekin.fuse_trial(run, TRIAL, "ukf"), tmp_path / "api_fused.csv")
     assert main(["fuse", ex, "--trial", TRIAL, "--fusion", "ukf", "--out", str(tmp_path / "cli_fused.csv")]) == 0
     assert (tmp_path / "api_fused.csv").read_bytes() == (tmp_path / "cli_fused.csv").read_bytes()
-    fusekin.write(fusekin.trial_angles(run, TRIAL, "select"), tmp_path / "api_angles.csv")
+    # the command writes each angle's sd by default (with_sd=True), --no-sd the plain angles
+    fusekin.write(fusekin.trial_angles(run, TRIAL, "select", with_sd=True), tmp_path / "api_angles.csv")
     assert main(["angles", ex, "--trial", TRIAL, "--out", str(tmp_path / "cli_angles.csv")]) == 0
     assert (tmp_path / "api_angles.csv").read_bytes() == (tmp_path / "cli_angles.csv").read_bytes()
+    fusekin.write(fusekin.trial_angles(run, TRIAL, "select"), tmp_path / "api_plain.csv")
+    assert main(["angles", ex, "--trial", TRIAL, "--no-sd", "--out", str(tmp_path / "cli_plain.csv")]) == 0
+    assert (tmp_path / "api_plain.csv").read_bytes() == (tmp_path / "cli_plain.csv").read_bytes()
 
 
 def test_open_session_error_is_one_line(tmp_path):

@@ -160,8 +160,9 @@ def _validate_sessions(sessions, fusions, jobs, progress, filter_name):
     return results, failures
 
 
-def _primary_curves(curves: list[dict], movement: str) -> tuple[dict, str]:
-    """Per method, the (S, 101) curves of the movement's primary joint and axis, and their title."""
+def _primary_curves(curves: list[dict], movement: str) -> tuple[dict, str, dict]:
+    """Per method, the (S, 101) curves of the movement's primary joint and axis, their title, and per
+    method with an sd the (S, 101) sd curves of the same angle."""
     tr = movements()[movement]
     pj = tr["joint"]
     j = joint_names().index(pj)
