@@ -80,7 +80,9 @@ def test_angles_cli_writes_mb_and_six_techniques_on_the_reference_clock(cohort, 
                  "--out", str(out)]) == 0
     hdr, data = read_table(out)
     assert hdr[0] == "time_s" and "knee_r:MB:xi" in hdr and "knee_r:PM:zeta" in hdr
-    assert len(hdr) == 1 + 10 * 7 * 3
+    # the 7 methods' angles, then (issue 11) the 6 techniques' _sd columns after all of them
+    assert len(hdr) == 1 + 10 * 7 * 3 + 10 * 6 * 3
+    assert not any(c.endswith("_sd") for c in hdr[:211]) and all(c.endswith("_sd") for c in hdr[211:])
     np.testing.assert_allclose(data[:3, 0], [0.0, 0.01, 0.02], atol=1e-6)
     knee_mb = data[:, hdr.index("knee_r:MB:xi")]
     knee_tp = data[:, hdr.index("knee_r:TP:xi")]

@@ -218,7 +218,8 @@ def trial_angles(run, trial, fusion: str = "select", continuous: bool = False, f
                  with_sd: bool = False) -> Angles:
     """Joint angles of one trial: marker reference (``MB``), the six techniques (and ``SDK``), after
     combining the Kinects by ``fusion``; with ``with_sd`` each technique's angles also get their 1-sigma
-    uncertainty (``Angles.sd``, :mod:`fusekin.pipeline_sd`; the ``_sd`` columns of ``angles.csv``)."""
+    uncertainty (``Angles.sd``, :mod:`fusekin.pipeline_sd`; the ``_sd`` columns of ``angles.csv``, which
+    ``fusekin angles`` writes by default: ``with_sd=True`` gives its bytes, the default its ``--no-sd``)."""
     from fusekin.angles import DEFAULT_SEQUENCE, angle_axes
     from fusekin.report.text import trial_notes
 
