@@ -135,8 +135,8 @@ def summary(acc: dict) -> dict:
     out = {}
     for (fusion, m, group), c in acc.items():
         if group == "error correlation":
-            out[f"{fusion} {group}"] = {"mean_r": c["r"] / max(c["nr"], 1), "n": c["nr"],
-                                        "position_coverage_2sd": c["pos_within"] / c["pos_n"] if c.get("pos_n") else None}
+            pos = c["pos_within"] / c["pos_n"] if c.get("pos_n") else None
+            out[f"{fusion} {group}"] = {"mean_r": c["r"] / max(c["nr"], 1), "n": c["nr"], "position_coverage_2sd": pos}
         elif c["n"]:
             out[f"{fusion} {m} {group}"] = {"coverage_2sd": c["within"] / c["n"], "n": c["n"],
                                             "rms_err_over_sd": float(np.sqrt(c["z2"] / c["n"])),

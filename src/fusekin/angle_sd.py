@@ -2,22 +2,24 @@
 joints -> segment frames -> joint angles function by an unscented transform, frame by frame.
 
 The transform (Julier & Uhlmann 2004, "Unscented filtering and nonlinear estimation", Proc. IEEE 92(3),
-sec. IV; the symmetric sigma set of their eq. 12):
+401-422; their symmetric sigma-point set):
 
 * Sigma points: the centre (the joints themselves) and, for every joint j and every principal direction
   k of its 3 x 3 covariance C_j = sum_k w_k v_k v_k^T, the two points that move joint j alone by
   ``+- sqrt(n + kappa) sqrt(w_k) v_k``. Moving one joint at a time is the symmetric set of the full
   (3J)-dimensional state because the covariance is **block diagonal**: the fused joints have no
-  cross-covariance between joints (fusekin's filter runs one independent filter per joint; the
-  bone-length constraints' coupling is not kept in its output), so a square root of the full covariance
+  cross-covariance between joints (fusekin's filter keeps each joint's own covariance only: its
+  bone-length pseudo-measurements couple joints, but their cross-covariances are not kept), so a square
+  root of the full covariance
   is made of the joints' own square roots. That no cross-joint correlation exists is the filter's own
   assumption, not a property of the body, and it is inherited here.
-* Parameters: ``n + kappa = 3``, Julier & Uhlmann's choice for Gaussian inputs (it matches the
-  Gaussian's fourth moment along every sigma direction; 2004, sec. IV-A, "a useful heuristic"): the
-  points sit at +-sqrt(3) sd of each joint's principal axes, each with weight ``1 / (2 (n + kappa)) =
-  1/6``. With n = 3J, kappa is negative and the centre's weight ``kappa / (n + kappa)`` too; the
+* Parameters: ``n + kappa = 3``, Julier & Uhlmann's heuristic for Gaussian inputs (it matches the
+  Gaussian's fourth moment along every sigma direction): the points sit at +-sqrt(3) sd of each
+  joint's principal axes, each with weight ``1 / (2 (n + kappa)) = 1/6``. With n = 3J, kappa is
+  negative and the centre's weight ``kappa / (n + kappa)`` too; the
   variance is therefore taken about the centre point's image, the modified form Julier & Uhlmann give
-  for negative kappa (Julier, Uhlmann & Durrant-Whyte 2000, IEEE TAC 45(3), sec. III), which is never
+  for negative kappa (Julier, Uhlmann & Durrant-Whyte 2000, "A new method for the nonlinear
+  transformation of means and covariances in filters and estimators", IEEE TAC 45(3)), which is never
   negative. The reported angle stays the centre point's (the method's own angle); only its sd comes
   from here.
 * Assumed: Gaussian joint errors with the given covariance (what the filter assumes), no correlation
