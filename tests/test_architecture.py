@@ -34,6 +34,8 @@ ROOMS = {
     "fusekin.simulate": "simulate",
     "fusekin.pipeline": "pipeline",
     "fusekin.kinematics": "kinematics",
+    "fusekin.pipeline_sd": "pipeline",
+    "fusekin.angle_sd": "angles",
     "fusekin.realtime": "realtime",
     "fusekin.live": "realtime",
     "fusekin.studies": "studies",

@@ -71,6 +71,18 @@ def technique_angles(joints, method: str, offsets=None, model: dict | None = Non
     return joint_angles(segment_frames(joints, method, offsets, model, continuous, axial, seeds), model)
 
 
+def technique_angles_of(method: str, continuous: bool = False, vertical: str = "z", model: dict | None = None,
+                        calibration: FrameCalibration | None = None, axial: bool = False):
+    """:func:`kinect_angles`' path of one technique as a function of lab joints (N, 25, 3) m -> angles
+    (N, J, 3) deg: into :func:`technique_space`, the segment frames (calibrated by ``calibration``,
+    with limb-plane frames if ``axial``), the joint angles. What :mod:`fusekin.angle_sd` pushes sigma
+    points through."""
+    space = technique_space(vertical).T
+    off = None if calibration is None else calibration.offset
+    seeds = None if calibration is None else calibration.seeds
+    return lambda j: technique_angles(np.asarray(j) @ space, method, off, model, continuous, axial, seeds)
+
+
 def kinect_angles(combined, t_eval: np.ndarray, methods=TECHNIQUES, continuous: bool = False,
                   vertical: str = "z", model: dict | None = None, calibrations: dict | None = None,
                   axial: bool = False) -> dict:

@@ -120,7 +120,7 @@ def _cmd_angles(args) -> int:
     check_frame_calibration(_read_session(args.session), args.frame_calibration)   # before the alignment
     return _each_trial(args, "angles", lambda run, tr: fusekin.trial_angles(
         run, tr, args.fusion, continuous=args.continuous, filter_name=args.filter,
-        frame_calibration=args.frame_calibration), write)
+        frame_calibration=args.frame_calibration, with_sd=not args.no_sd), write)
 
 
 def _say(args, text) -> None:
