@@ -203,9 +203,7 @@ def write_skeleton_mcap(path, streams, poses: dict, bone_lengths=None, space: st
     if joint_offsets:
         cal["joint_offsets"] = joint_offsets
     if self_calibration:
-        cal["self_calibration"] = {
-            "systematic": bool(self_calibration.get("systematic", False)),
-            "sd_scale": {k: np.asarray(v, float).tolist() for k, v in (self_calibration.get("sd_scale") or {}).items()}}
+        cal["self_calibration"] = _self_calibration_record(self_calibration)
     # messages of all channels in log-time order (stable: at equal times the stream order), as a
     # recorder would have written them
     chan = np.concatenate([np.full(len(t), i) for i, t in enumerate(times)]) if times else np.zeros(0, int)
@@ -329,6 +327,12 @@ def open_skeleton_mcap(path) -> SkeletonFile:
                                 "to their calibration")
     return SkeletonFile(path, tuple(sensors), poses, bone_lengths, str(cal.get("space", "lab")), origin,
                         str(cal.get("source", "")), n, offsets, _self_calibration(path, cal, poses))
+
+
+def _self_calibration_record(sc: dict) -> dict:
+    """``self_calibration`` as the record's plain JSON."""
+    return {"systematic": bool(sc.get("systematic", False)),
+            "sd_scale": {k: np.asarray(v, float).tolist() for k, v in (sc.get("sd_scale") or {}).items()}}
 
 
 def _self_calibration(path, cal: dict, poses: dict) -> dict:
