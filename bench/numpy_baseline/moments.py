@@ -1,0 +1,197 @@
+"""The filter's closed-form algebra on moment matrices: the Kalman predict and update of
+:func:`fusekin.fusion.ukf.step`, batched over joints.
+
+A joint's Gaussian is kept as its *moment matrix* ``PX = [P | x]``, shape (J, 6, 7) for the state
+``[p, v]`` (lab m, m/s), or, while the offline smoother needs it, the lag-augmented (J, 12, 13)
+``[[Pk, C, m], [C^T, P, x]]`` of :mod:`.smoother`; there are no cross-covariances between joints.
+
+The motion model (constant velocity, :mod:`.motion`) and the measurement function (lab position into a
+sensor's camera space, an affine map, moved into lab space by :func:`fusekin.fusion.noise.lab_measurements`)
+are linear, so their unscented transform is exact: it returns the linear Kalman predict and update
+(Julier & Uhlmann 2004, "Unscented filtering and nonlinear estimation", Proc. IEEE 92(3), sec. IV: the
+UT captures the mean and covariance of any linear map exactly). This module computes them in closed form
+- a few batched products of the moment matrix, the 3x3 innovation covariances inverted by their adjugate
+(:func:`adjugate3`) - which gives the numbers of the textbook UKF as filterpy 2.0.0 implements it (the
+tests check it against the batched UT of :mod:`.sigma_points` and the whole filter against filterpy).
+What is *not* here: where the measurement noise comes from (:mod:`.noise`), the bone constraints
+(:mod:`.constraints`), the filter's events and state (:mod:`.ukf`).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from fusekin.fusion.motion import process_noise_terms
+
+
+def moments(x: np.ndarray, P: np.ndarray, lag: bool = False) -> np.ndarray:
+    """Moment matrices of per-joint Gaussians.
+
+    Parameters
+    ----------
+    x : ndarray, shape (J, 6)
+    P : ndarray, shape (J, 6, 6)
+        Read from its lower triangle (the result is exactly symmetric).
+    lag : bool
+        Also start the smoother's lag augmentation at this state.
+
+    Returns
+    -------
+    ndarray, shape (J, 6, 7) ``[P | x]``, or with ``lag`` (J, 12, 13) ``[[P, P, x], [P, P, x]]``: the
+    lagged copy of the state equals the state, and so does their cross-covariance.
+    """
+    return node_moments(np.concatenate([P, x[:, :, None]], axis=2), lag)
+
+
+def _node_index(r: int, lag: bool) -> np.ndarray:
+    # Flat indices into (r, r + 1) moment matrices whose last 6 rows hold the current [P | x]: the
+    # symmetric [P | x] (lower triangle of P), twice over with the lag.
+    o = r - 6
+    m = 12 if lag else 6
+    idx = np.empty((m, m + 1), dtype=np.intp)
+    for a in range(m):
+        i = a % 6
+        for b in range(m + 1):
+            src = (o + i, r) if b == m else (o + max(i, b % 6), o + min(i, b % 6))
+            idx[a, b] = src[0] * (r + 1) + src[1]
+    return idx
+
+
+_NODE_INDEX = {(r, lag): _node_index(r, lag) for r in (6, 12) for lag in (False, True)}
+
+
+def node_moments(PX: np.ndarray, lag: bool) -> np.ndarray:
+    """The moments a tick leaves: the current state of ``PX`` (J, r, r + 1) (its last 6 rows), with P
+    symmetrised from its lower triangle, as ``[P | x]`` (J, 6, 7) or with the lag restarted (J, 12, 13).
+
+    One gather: the symmetrisation costs nothing extra, and it keeps the rounding asymmetry of the
+    predictions from accumulating over a session (the updates, whose innovation inverse reads a lower
+    triangle too, do not amplify it).
+    """
+    J, r = PX.shape[:2]
+    idx = _NODE_INDEX[(r, lag)]
+    return PX.reshape(J, -1)[:, idx.ravel()].reshape((J,) + idx.shape)
+
+
+class Predictor(NamedTuple):
+    """Constants of :func:`predict_moments` for one state layout (build with :func:`make_predictor`).
+
+    ``Fc0`` with ``dt`` in the three entries that couple velocity into position is the transition
+    applied to the columns of ``PX`` (identity on the lagged block and on the mean column); ``Q`` holds
+    the three parts of the process noise (:func:`.motion.process_noise_terms`) laid out like ``PX``,
+    flattened.
+    """
+
+    n: int
+    Fc0: np.ndarray     # (n + 1, n + 1)
+    Q: np.ndarray       # (3, J * n * (n + 1))
+
+
+def make_predictor(q: np.ndarray, lag: bool) -> Predictor:
+    """:class:`Predictor` for process noise intensities ``q`` (J,) and the plain or lag-augmented state."""
+    n = 12 if lag else 6
+    o = n - 6
+    J = len(q)
+    Q = np.zeros((3, J, n, n + 1))
+    Q[:, :, o:n, o:n] = process_noise_terms(q)
+    return Predictor(n, np.eye(n + 1), Q.reshape(3, -1))
+
+
+def predict_moments(PX: np.ndarray, dt: float, pred: Predictor) -> np.ndarray:
+    """Constant-velocity prediction of moment matrices over ``dt`` seconds (closed form).
+
+    Parameters
+    ----------
+    PX : ndarray, shape (J, n, n + 1)
+        ``[P | x]`` (n = 6), or the lag-augmented moments (n = 12, the current state in the last 6 rows).
+    dt : float
+        Seconds, >= 0.
+    pred : Predictor
+
+    Returns
+    -------
+    ndarray, shape (J, n, n + 1)
+        ``F PX Fc + Q(dt)``: ``x -> F x``, ``P -> F P F^T + Q``, the lag's ``C -> C F^T`` and its mean and
+        covariance unchanged (``F = [[I, dt I], [0, I]]``, ``Q`` the CWNA noise of :mod:`.motion`) - the
+        moments the unscented transform of the linear transition returns.
+    """
+    J, n = PX.shape[:2]
+    o = n - 6
+    Fc = pred.Fc0.copy()
+    Fc[o + 3, o] = Fc[o + 4, o + 1] = Fc[o + 5, o + 2] = dt
+    out = (PX.reshape(J * n, n + 1) @ Fc).reshape(J, n, n + 1)  # columns: C F^T, P F^T
+    out[:, o:o + 3] += dt * out[:, o + 3:n]                       # rows: p += dt v (mean column too)
+    out += (np.array([dt ** 3 / 3.0, dt ** 2 / 2.0, dt]) @ pred.Q).reshape(J, n, n + 1)
+    return out
+
+
+#: Flat indices (row-major 3x3) of the adjugate of a symmetric 3x3 matrix S, read from its lower triangle
+#: only (flat 0, 3, 4, 6, 7, 8): entry k of ``adj(S)`` is ``S[a] S[b] - S[c] S[d]`` with (a, c, b, d) the
+#: rows of this table, in this order so that one product of its halves gives both terms.
+ADJ3 = np.array([
+    [4, 6, 3, 7, 0, 6, 3, 3, 0],    # a
+    [7, 3, 6, 3, 6, 0, 4, 0, 3],    # c
+    [8, 7, 7, 6, 8, 3, 7, 6, 4],    # b
+    [7, 8, 4, 8, 6, 7, 6, 7, 3],    # d
+])
+
+
+def adjugate3(S9: np.ndarray):
+    """Adjugate and determinant of symmetric 3x3 matrices given flattened row-major, shape (..., 9).
+
+    Returns ``adj`` (..., 9) and ``det`` (...,): ``S^-1 = adj / det`` (cofactor expansion along the first
+    column). Only the lower triangle is read (as ``np.linalg.cholesky`` does), so the inverse is that of
+    an exactly symmetric matrix even when rounding has left S slightly asymmetric: a Kalman update with
+    an asymmetric ``S^-1`` would amplify the asymmetry of the covariance from step to step. Closed form,
+    without a LAPACK call per matrix: for the well-conditioned covariances of the filter (a positive
+    definite noise or process-noise part) its rounding is that of a few products.
+    """
+    g = S9[..., ADJ3]
+    ab = g[..., :2, :] * g[..., 2:, :]
+    adj = ab[..., 0, :] - ab[..., 1, :]
+    return adj, (S9[..., None, 0::3] @ adj[..., 0::3, None])[..., 0, 0]
+
+
+def update_moments(PX: np.ndarray, z_pad: np.ndarray, R: np.ndarray, gate):
+    """Kalman update of moment matrices with a lab-space position measurement and a chi-square gate.
+
+    Parameters
+    ----------
+    PX : ndarray, shape (J, n, n + 1)
+        Prior moments (:func:`predict_moments`); the measured position is in rows ``n-6 .. n-4``.
+    z_pad : ndarray, shape (J, 3, n + 1)
+        Zeros, and the measured lab positions (m) in the last column: finite everywhere.
+    R : ndarray, shape (J, 3, 3)
+        Their covariances, m^2, positive definite everywhere (any placeholder where not usable).
+    gate : float or ndarray, shape (J,)
+        A measurement with ``d2 = y^T S^-1 y > gate`` is rejected; a negative gate marks a joint
+        without a measurement (:class:`fusekin.fusion.ukf.Frame` ``gate``).
+
+    Returns
+    -------
+    PX : ndarray, shape (J, n, n + 1)
+        Posterior moments: ``x + K y`` and ``P - K S K^T`` (``K = Pxz S^-1``, ``S = H P H^T + R``,
+        ``H = [I 0]``; for the augmented moments the same update of the stacked state, which is the lag
+        update of :mod:`.smoother`) where accepted, the prior elsewhere.
+    accepted : ndarray of bool, shape (J,)
+        Within the gate.
+    d2 : ndarray, shape (J,)
+        Squared Mahalanobis distance of the innovation (meaningless where there is no measurement).
+
+    Notes
+    -----
+    ``T = PX[rows of p] - z_pad`` holds ``[Pxz^T | -y]``, so one product ``Pxz^T``-by-``S^-1 T`` updates
+    covariance and mean together. ``S^-1 = adj(S) / det(S)`` in closed form (S is symmetric positive
+    definite: its measurement-noise part alone is; :func:`adjugate3`).
+    """
+    J, n = PX.shape[:2]
+    o = n - 6
+    T = PX[:, o:o + 3, :] - z_pad
+    S = T[:, :, o:o + 3] + R
+    adj, det = adjugate3(S.reshape(J, 9))
+    U = adj.reshape(J, 3, 3) @ T                                   # det(S) S^-1 T
+    d2 = (T[:, None, :, n] @ U[:, :, n:])[:, 0, 0] / det
+    accepted = d2 <= gate
+    U *= (accepted / det)[:, None, None]
+    return PX - T[:, :, :n].swapaxes(1, 2) @ U, accepted, d2
