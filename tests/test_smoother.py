@@ -2,9 +2,10 @@
 the full model (bone constraints, visibility) that the filterpy reference cannot run.
 
 The reference replays the merged events one at a time through `ukf.step` with the lag-augmented state
-and runs its own RTS backward pass over the output nodes in float64 with `np.linalg.inv`, modelling
-only the documented float32 storage of the per-node G^T and D. It shares neither the gains (the blocked
-closed-form 6x6 inverses of `interval_gains`) nor the backward pass (7x7 moment products over blocks)
+and runs its own RTS backward pass over the output nodes in float64 with `np.linalg.inv` (the gains
+are float64 in the offline path too since the compiled kernels; they were stored as float32 before,
+which this reference modelled with `records`). It shares neither the gains (the closed-form 6x6
+inverses of `smoother.node_terms`) nor the backward pass (the checkpointed chunks of the offline path)
 with the offline path. (Written by a speed attempt that was not kept; this part of it tests the
 smoother as it is.)
 """
@@ -23,7 +24,7 @@ PARAMS = ukf.load_params()
 COMPARABLE = ukf.FusionParams(replace(PARAMS.motion, constraints=False), replace(PARAMS.noise, occlusion=False))
 
 
-def replay_smoother(streams, t_out, lengths, params, records=np.float32):
+def replay_smoother(streams, t_out, lengths, params, records=np.float64):
     """Smoothed positions and position covariances (K, J, 3), (K, J, 3, 3) at the outputs from the first
     one after initialisation on (NaN before), and that first index."""
     model = ukf.make_model([s[4] for s in streams], lengths, params, track_lag=True)
@@ -92,7 +93,25 @@ def test_offline_smoother_is_the_replay_with_the_lag(name):
     streams, t_out, lengths, params = scenarios()[name]
     fs = fuse_streams(streams, t_out, lengths, params, smooth=True)
     pos, cov, first = replay_smoother(streams, t_out, lengths, params)
-    _check(fs, pos, cov, first, atol=1e-9, rtol=1e-7)
+    _check(fs, pos, cov, first, atol=1e-12, rtol=1e-9)     # float64 gains on both sides (were 1e-9, 1e-7 with float32)
     # before the first output after initialisation: the smoothed first estimate, held
     if first:
         np.testing.assert_array_equal(fs.joints[:first], np.broadcast_to(fs.joints[first], fs.joints[:first].shape))
+
+
+@pytest.mark.parametrize("name", ["comparable", "full", "dense"])
+@pytest.mark.parametrize("chunk", [1, 4, 7])
+def test_checkpointed_smoother_is_bit_identical_to_one_chunk(name, chunk, monkeypatch):
+    """Chunks of a few outputs (the filter re-run from each checkpoint in the backward pass) give the
+    same bits as the whole session in one chunk (the default for sessions this short)."""
+    from fusekin.fusion import smoother
+
+    streams, t_out, lengths, params = scenarios()[name]
+    whole = fuse_streams(streams, t_out, lengths, params, smooth=True)
+    monkeypatch.setattr(smoother, "chunk_length", lambda n: chunk)
+    chunked = fuse_streams(streams, t_out, lengths, params, smooth=True)
+    np.testing.assert_array_equal(chunked.joints, whole.joints)
+    np.testing.assert_array_equal(chunked.cov, whole.cov)
+    np.testing.assert_array_equal(chunked.flags, whole.flags)
+    for key in ("updates", "gated", "occluded", "inferred", "frames"):
+        np.testing.assert_array_equal(chunked.info[key], whole.info[key])

@@ -263,7 +263,7 @@ def test_bone_update_equals_full_12_dim_unscented_transform():
     for alpha, beta, kappa in [(1.0, 2.0, 0.0), (0.5, 2.0, 1.0)]:     # the model's and a centre-weighted set
         w = sp.merwe_weights(12, alpha, beta, kappa)
         G = np.concatenate([P, x[..., None]], axis=-1)
-        delta, res = con.bone_update(G, np.linalg.cholesky(P), length, var, con.bone_terms(w))
+        delta, res = con.bone_update(G, length, var, con.bone_terms(w))
         pts = MerweScaledSigmaPoints(12, alpha, beta, kappa)
         for b in range(n):
             xb = x[b].ravel()
@@ -373,20 +373,29 @@ def test_update_keeps_the_prior_of_joints_without_a_measurement_or_outside_the_g
     assert (np.trace(PX[acc][:, :3, :3], axis1=1, axis2=2) < np.trace(PX0[acc][:, :3, :3], axis1=1, axis2=2)).all()
 
 
-def test_adjugate_inverse_reads_the_lower_triangle_and_spd6_inverse_is_the_inverse():
+def test_update_inverse_reads_the_lower_triangle_and_spd6_inverse_is_the_inverse():
     rng = np.random.default_rng(10)
-    A = rng.normal(size=(40, 3, 3))
-    S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
-    adj, det = mo.adjugate3(S.reshape(40, 9))
-    np.testing.assert_allclose(adj.reshape(40, 3, 3) / det[:, None, None], np.linalg.inv(S), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(det, np.linalg.det(S), rtol=1e-12)
-    # an asymmetric upper triangle is ignored: the inverse is that of the symmetric lower one
-    S2 = S.copy()
-    S2[:, 0, 1] += 1.0
-    S2[:, 1, 2] -= 2.0
-    adj2, det2 = mo.adjugate3(S2.reshape(40, 9))
-    np.testing.assert_array_equal(adj2, adj)
-    np.testing.assert_array_equal(det2, det)
+    x, P = _random_states(rng, 40)
+    A = rng.normal(size=(40, 3, 3)) * 0.05
+    R = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(3)
+    z_pad = np.zeros((40, 3, 7))
+    z_pad[:, :, 6] = x[:, :3] + rng.normal(size=(40, 3)) * 0.05
+    PX, acc, d2 = mo.update_moments(mo.moments(x, P), z_pad, R, np.inf)
+    # the textbook update with numpy's inverse
+    S = P[:, :3, :3] + R
+    y = z_pad[:, :, 6] - x[:, :3]
+    K = P[:, :, :3] @ np.linalg.inv(S)
+    np.testing.assert_allclose(d2, np.einsum("ji,ji->j", y, np.linalg.solve(S, y[..., None])[..., 0]), rtol=1e-10)
+    np.testing.assert_allclose(PX[:, :, 6], x + (K @ y[..., None])[..., 0], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(PX[:, :, :6], P - K @ np.swapaxes(P[:, :, :3], 1, 2), rtol=1e-9, atol=1e-12)
+    assert acc.all()
+    # an asymmetric upper triangle of S is ignored: the inverse is that of the symmetric lower one
+    R2 = R.copy()
+    R2[:, 0, 1] += 1.0
+    R2[:, 1, 2] -= 2.0
+    PX2, _, d2b = mo.update_moments(mo.moments(x, P), z_pad, R2, np.inf)
+    np.testing.assert_array_equal(d2b, d2)
+    np.testing.assert_array_equal(PX2, PX)
     B = rng.normal(size=(7, 5, 6, 6))
     P6 = B @ np.swapaxes(B, -1, -2) + 1e-3 * np.eye(6)
     P6[..., 3:, 3:] *= 100.0                             # position and velocity scales differ

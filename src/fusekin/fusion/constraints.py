@@ -33,6 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fusekin.fusion import kernels as _k
+
 
 def bone_batches(bones: np.ndarray) -> tuple[np.ndarray, ...]:
     """Split bones into batches in which no joint appears twice (greedy edge colouring).
@@ -77,6 +79,7 @@ class BoneTerms(NamedTuple):
     mix: np.ndarray     # (14, 7)
     wc: np.ndarray      # (14,)
     c: float
+    wm: np.ndarray      # (14,) mix[:, 0], contiguous (what the kernel reads)
 
 
 def bone_terms(w) -> BoneTerms:
@@ -100,45 +103,50 @@ def bone_terms(w) -> BoneTerms:
         for i in range(3):
             mix[7 * j + i, 1 + 3 * j + i] = 1.0
             mix[7 * j + 3 + i, 1 + 3 * j + i] = -1.0
-    return BoneTerms(gram, mix, wc, float(wi * g))
+    return BoneTerms(gram, mix, wc, float(wi * g), np.ascontiguousarray(mix[:, 0]))
 
 
-def bone_update(G, L, length, var, terms: BoneTerms):
-    """Unscented update of (parent, child) joint pairs with the pseudo-measurement ``|p_c - p_p| = L``.
+def apply_bones(PX6, pairs, lengths, var: float, floor: float, terms: BoneTerms):
+    """Unscented updates of joints' moments with the pseudo-measurements ``|p_c - p_p| = L``, bone after
+    bone in the order given (compiled: :func:`fusekin.fusion.kernels.bones`).
 
     Parameters
     ----------
-    G : ndarray, shape (B, 2, 6, 7)
-        Moment matrices ``[P | x]`` (m, m/s) of each bone's parent (index 0) and child (index 1).
-    L : ndarray, shape (B, 2, 6, 6)
-        Lower Cholesky factors of their covariances ``G[..., :6]``.
-    length : ndarray, shape (B,)
+    PX6 : ndarray, shape (J, 6, 7)
+        Moment matrices ``[P | x]`` (m, m/s).
+    pairs : ndarray of int, shape (B, 2)
+        (parent, child) of each bone, the joint-disjoint batches of :func:`bone_batches` one after the
+        other (within a batch the order does not matter: no joint is in two of its bones).
+    lengths : ndarray, shape (B,)
         Bone lengths, m.
     var : float
         Pseudo-measurement variance, m^2.
+    floor : float
+        Eigenvalue floor of the Cholesky factor of a covariance that is not positive definite
+        (:func:`fusekin.fusion.sigma_points.guarded_cholesky`, applied to that joint alone).
     terms : BoneTerms
         For the scaled-UT weights of n = 12.
 
     Returns
     -------
-    delta : ndarray, shape (B, 2, 6, 7)
-        Corrections of the moment matrices: ``[-pxz pxz^T / S | pxz (L - zbar) / S]`` per joint, the
-        marginal (rank 1) covariance correction and the mean correction.
+    PX6 : ndarray, shape (J, 6, 7)
+        New moments: per bone and joint of the pair, ``+ [-pxz pxz^T / S | pxz (L - zbar) / S]``, the
+        marginal (rank 1) covariance correction and the mean correction, with
+        ``pxz = w gamma L_j[:, :3] (h+ - h-)`` and ``S`` the weighted spread of the 14 distinct lengths
+        plus ``var`` (module docstring).
     residual : ndarray, shape (B,)
-        ``L`` minus the predicted length ``zbar``, m.
+        ``L`` minus the predicted length ``zbar``, m, of each bone before its update.
     """
+    return _k.bones(np.ascontiguousarray(PX6, dtype=float), np.ascontiguousarray(pairs, dtype=np.int64),
+                    np.ascontiguousarray(lengths, dtype=float), float(var), float(floor), terms.gram, terms.wm,
+                    terms.wc, terms.c)
+
+
+def bone_update(G, length, var, terms: BoneTerms, floor: float = 1e-12):
+    """:func:`apply_bones` on (parent, child) pairs given apart: ``G`` (B, 2, 6, 7) the moment matrices of
+    each bone's parent (index 0) and child (index 1), ``length`` (B,); returns the corrections
+    ``delta`` (B, 2, 6, 7) and the residuals (B,)."""
     B = G.shape[0]
-    xp = G[:, :, :3, 6]
-    dj = xp - xp[:, ::-1]                                              # bone vector seen from each joint
-    Y = np.concatenate([L[:, :, :3, :3], dj[..., None]], axis=3)       # (B, 2, 3, 4)
-    h = np.sqrt((np.swapaxes(Y, 2, 3) @ Y).reshape(B, 2, 16) @ terms.gram).reshape(B, 14)
-    zv = h @ terms.mix                                                 # zbar, h+ - h- per column
-    zbar = zv[:, 0]
-    dev = h - zbar[:, None]
-    k = terms.c / ((dev * dev) @ terms.wc + var)                       # c / S
-    residual = length - zbar
-    a = L[:, :, :, :3] @ zv[:, 1:].reshape(B, 2, 3, 1)                # Cov[x_j, z] / c, (B, 2, 6, 1)
-    coef = np.empty((B, 2, 7))
-    coef[:, :, :6] = a[..., 0] * (-terms.c * k)[:, None, None]
-    coef[:, :, 6] = (residual * k)[:, None]
-    return a * coef[:, :, None, :], residual
+    PX6 = np.ascontiguousarray(G, dtype=float).reshape(2 * B, 6, 7)
+    out, residual = apply_bones(PX6, np.arange(2 * B).reshape(B, 2), length, var, floor, terms)
+    return (out - PX6).reshape(G.shape), residual

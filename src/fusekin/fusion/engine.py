@@ -34,7 +34,6 @@ from fusekin.fusion.ukf import (
 from fusekin.geometry import RigidTransform
 from fusekin.skeleton import FLAG_BEFORE_FIRST, FLAG_PREDICTED, Skeleton
 
-_CHUNK = 64                 # output frames per vectorised smoother-gain computation
 _BLOCK = 64                 # sensor frames prepared (moved into lab space) at once
 
 
@@ -176,7 +175,7 @@ def fuse_streams(streams, t_out, bone_lengths=None, params: FusionParams | None 
     per_stream, frames_per_output = _output_intervals(ev, len(t_out), len(streams))
     run = _forward(ev, blocks, model, t_out, smooth)
     flags = _predicted_flags(blocks, per_stream, run.first, len(t_out))
-    _complete_outputs(run, t_out, model, smooth, flags)
+    _complete_outputs(run, t_out, model, smooth, flags, blocks, ev)
     sd = np.sqrt(np.trace(run.cov, axis1=-2, axis2=-1) / 3.0)
     return Skeleton(t_out, run.pos, sd=sd, cov=run.cov, flags=flags,
                     info=_diagnostics(streams, ev, blocks, frames_per_output, run.first))
@@ -212,60 +211,101 @@ def _output_intervals(ev: _Events, K: int, S: int):
     return [interval[fsrc == s] for s in range(S)], frames_per_output[:K].astype(np.uint16)
 
 
+class _Checkpoint(NamedTuple):
+    """Where the backward pass can re-filter from: the state after the tick of output ``k``, the index
+    of the next event, and each stream's consumption position of its next frame."""
+
+    k: int
+    state: FilterState
+    event: int
+    frames: tuple
+
+
 class _Pass(NamedTuple):
     """What the filter pass leaves for the output assembly."""
 
     state: FilterState               # after the last event
     first: int                       # the first output after the first usable frame (-1: none)
     first_state: FilterState | None  # the state at that output
-    intervals: _sm.Intervals | None  # the smoother's record, from the first output on (smooth only)
+    checkpoints: list                # _Checkpoint at the start of each chunk of outputs (smooth only)
+    chunk: _sm.Chunk | None          # the smoother's record of the last chunk (smooth only)
     pos: np.ndarray                  # (K, J, 3) the filtered outputs (without smoothing), else zeros
     cov: np.ndarray                  # (K, J, 3, 3) likewise
 
 
-def _forward(ev: _Events, blocks: list, model: FilterModel, t_out: np.ndarray, smooth: bool) -> _Pass:
-    """Every event through :func:`step`, in the merged order: the hot loop (per frame only the row of its
-    prepared block and its per-joint records)."""
-    K, J = len(t_out), 25
-    out_pos = np.zeros((K, J, 3))
-    out_cov = np.zeros((K, J, 3, 3))
-    occlusion = model.params.noise.occlusion
-    intervals = first_state = None
-    state = None
-    first = -1
+def _steps(ev: _Events, lo: int, hi: int, blocks: list, model: FilterModel, t_out, state, on_tick,
+           record: bool = True):
+    """Events ``lo .. hi - 1`` through :func:`step`, in the merged order: the hot loop (per frame only the
+    row of its prepared block and, with ``record``, its per-joint records). ``on_tick(e, k, state, info)``
+    after each output's tick (e its event index); returns the state after the last event."""
+    occlusion = record and model.params.noise.occlusion
     events = [[] for _ in blocks]           # the current block's events of each stream
     row = [0] * len(blocks)
-    for kd, s, i in zip(ev.kind.tolist(), ev.src.tolist(), ev.idx.tolist()):
+    for e, kd, s, i in zip(range(lo, hi), ev.kind[lo:hi].tolist(), ev.src[lo:hi].tolist(), ev.idx[lo:hi].tolist()):
         if kd == 0:
             r = row[s]
             if r == len(events[s]):
                 events[s], r = blocks[s].load(), 0
             row[s] = r + 1
             state, info = step(state, events[s][r], model)
-            if state is not None:
+            if record and state is not None:
                 bl = blocks[s]
                 bl.acc[r] = info.accepted
                 if occlusion:
                     bl.occ[r] = info.occluded
             continue
-        k = i
-        state, info = step(state, Tick(t_out[k]), model)
-        if state is None:
-            continue
-        if first < 0:
-            first, first_state = k, state
+        state, info = step(state, Tick(t_out[i]), model)
+        if state is not None:
+            on_tick(e, i, state, info, row)
+    return state
+
+
+def _forward(ev: _Events, blocks: list, model: FilterModel, t_out: np.ndarray, smooth: bool) -> _Pass:
+    """The filter pass: the filtered outputs (``smooth=False``), or the smoother's record of the last
+    chunk of outputs and a checkpoint at the start of each chunk (:mod:`.smoother`)."""
+    K, J = len(t_out), 25
+    out_pos = np.zeros((K, J, 3))
+    out_cov = np.zeros((K, J, 3, 3))
+    run = {"first": -1, "first_state": None, "chunk": None}
+    checkpoints = []
+
+    def on_tick(e, k, state, info, row):
+        chunk = run["chunk"]
+        if run["first"] < 0:
+            run["first"], run["first_state"] = k, state
             if smooth:
-                intervals = _sm.Intervals(K, J, first, _CHUNK)
+                run["chunk"] = _sm.Chunk(k, min(_sm.chunk_length(K - k), max(K - 1 - k, 1)), J)
+                checkpoints.append(_Checkpoint(k, state, e + 1, _positions(blocks, row)))
         elif smooth:
-            intervals.add(info.prior)
+            chunk.add(info.prior)
+            if chunk.full and k < K - 1:
+                checkpoints.append(_Checkpoint(k, state, e + 1, _positions(blocks, row)))
+                chunk.k0, chunk.n = k, 0            # the finished chunk is re-filtered in the backward pass
         if not smooth:
             out_pos[k] = state.PX[:, :3, 6]
             out_cov[k] = state.PX[:, :3, :3]
+
+    state = _steps(ev, 0, len(ev.kind), blocks, model, t_out, None, on_tick)
     if state is None:
         raise ValueError("no stream has a usable joint (all NotTracked or NaN)")
     for bl in blocks:
         bl.flush()
-    return _Pass(state, first, first_state, intervals, out_pos, out_cov)
+    return _Pass(state, run["first"], run["first_state"], checkpoints, run["chunk"], out_pos, out_cov)
+
+
+def _positions(blocks: list, row: list) -> tuple:
+    """Each stream's consumption position of its next frame."""
+    return tuple(bl.at_row(r) for bl, r in zip(blocks, row))
+
+
+def _refilter(ev: _Events, blocks: list, model: FilterModel, t_out, cp: _Checkpoint, k_end: int, chunk):
+    """Re-run the filter from checkpoint ``cp`` to the tick of output ``k_end``, recording the priors of
+    outputs ``cp.k + 1 .. k_end`` into ``chunk`` (the same steps on the same state: the same bits)."""
+    chunk.k0, chunk.n = cp.k, 0
+    hi = int(np.flatnonzero((ev.kind == 1) & (ev.idx == k_end))[0]) + 1
+    readers = [bl.reader(p) for bl, p in zip(blocks, cp.frames)]
+    _steps(ev, cp.event, hi, readers, model, t_out, cp.state, lambda e, k, st, info, row: chunk.add(info.prior),
+           record=False)
 
 
 def _predicted_flags(blocks: list, per_stream: list, first: int, K: int) -> np.ndarray:
@@ -279,7 +319,8 @@ def _predicted_flags(blocks: list, per_stream: list, first: int, K: int) -> np.n
     return flags
 
 
-def _complete_outputs(run: _Pass, t_out: np.ndarray, model: FilterModel, smooth: bool, flags: np.ndarray):
+def _complete_outputs(run: _Pass, t_out: np.ndarray, model: FilterModel, smooth: bool, flags: np.ndarray,
+                      blocks: list, ev: _Events):
     """Write the smoothed outputs (the backward pass) and those before the first estimate into
     ``run.pos``, ``run.cov``, and flag the latter FLAG_BEFORE_FIRST."""
     pos, cov, first, state = run.pos, run.cov, run.first, run.state
@@ -288,15 +329,28 @@ def _complete_outputs(run: _Pass, t_out: np.ndarray, model: FilterModel, smooth:
         _fill_before_first(pos, cov, t_out, len(t_out), state.x, state.P, model.q, t_ref=state.t)
         return
     if smooth:
-        # Frames after the last output still inform it: the lag carried since then holds the last
-        # output's state given all the data, the start of the backward pass.
-        lag = state.lag
-        x0, P0 = run.intervals.backward(lag.m, lag.Pk, pos, cov)
+        x0, P0 = _backward(run, blocks, ev, model, t_out)
     else:
         x0, P0 = run.first_state.x, run.first_state.P
     if first > 0:
         _fill_before_first(pos, cov, t_out, first, x0, P0, model.q)
         flags[:first] |= FLAG_BEFORE_FIRST
+
+
+def _backward(run: _Pass, blocks: list, ev: _Events, model: FilterModel, t_out):
+    """The smoother's backward pass, chunk by chunk from the last output (the last chunk from the forward
+    pass's record, each earlier one re-filtered from its checkpoint); returns the smoothed full state
+    at the first output."""
+    pos, cov = run.pos, run.cov
+    # Frames after the last output still inform it: the lag carried since then holds the last output's
+    # state given all the data, the start of the backward pass.
+    xs, Ps = _sm.start_backward(run.state.lag, len(t_out) - 1, pos, cov)
+    chunk = run.chunk
+    chunk.backward(xs, Ps, pos, cov)
+    for c in range(len(run.checkpoints) - 2, -1, -1):
+        _refilter(ev, blocks, model, t_out, run.checkpoints[c], run.checkpoints[c + 1].k, chunk)
+        chunk.backward(xs, Ps, pos, cov)
+    return xs, 0.5 * (Ps + np.swapaxes(Ps, -1, -2))
 
 
 def _diagnostics(streams: list[Stream], ev: _Events, blocks: list, frames_per_output: np.ndarray,
@@ -330,14 +384,23 @@ class _Blocks:
     """One stream's frames in consumption (time) order: prepared for the filter a block at a time, and
     the per-joint counts of what the filter did with them, reduced a block at a time."""
 
-    def __init__(self, s: int, stream: Stream, order: np.ndarray, model: FilterModel):
-        self.s, self.model, self.occlusion = s, model, model.params.noise.occlusion
+    def __init__(self, s: int, stream: Stream, order: np.ndarray, model: FilterModel, start: int = 0):
+        self.s, self.model, self.occlusion, self.stream = s, model, model.params.noise.occlusion, stream
         self.t, self.joints, self.state = stream.t_ref, stream.joints, stream.state
         self.order = order
         self.pos = -1                                      # consumption position of the current frame
         self.counts = np.zeros((4, self.joints.shape[1]), np.int64)   # updates, usable, occluded, inferred
         self.any_update = np.zeros(len(order), bool)
-        self._lo = self._hi = 0
+        self._lo = self._hi = start
+
+    def at_row(self, r: int) -> int:
+        """Consumption position of row ``r`` of the current block."""
+        return self._lo + r
+
+    def reader(self, start: int) -> _Blocks:
+        """The same frames from consumption position ``start`` on (for re-filtering; its counts are not
+        used)."""
+        return _Blocks(self.s, self.stream, self.order, self.model, start)
 
     def load(self):
         """Prepare the next block; returns its Measurement events in consumption order."""

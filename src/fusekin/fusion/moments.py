@@ -11,7 +11,7 @@ are linear, so their unscented transform is exact: it returns the linear Kalman 
 (Julier & Uhlmann 2004, "Unscented filtering and nonlinear estimation", Proc. IEEE 92(3), sec. IV: the
 UT captures the mean and covariance of any linear map exactly). This module computes them in closed form
 - a few batched products of the moment matrix, the 3x3 innovation covariances inverted by their adjugate
-(:func:`adjugate3`) - which gives the numbers of the textbook UKF as filterpy 2.0.0 implements it (the
+- which gives the numbers of the textbook UKF as filterpy 2.0.0 implements it (the
 tests check it against the batched UT of :mod:`.sigma_points` and the whole filter against filterpy).
 What is *not* here: where the measurement noise comes from (:mod:`.noise`), the bone constraints
 (:mod:`.constraints`), the filter's events and state (:mod:`.ukf`).
@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fusekin.fusion.motion import process_noise_terms
+from fusekin.fusion import kernels as _k
 
 
 def moments(x: np.ndarray, P: np.ndarray, lag: bool = False) -> np.ndarray:
@@ -69,33 +69,21 @@ def node_moments(PX: np.ndarray, lag: bool) -> np.ndarray:
     predictions from accumulating over a session (the updates, whose innovation inverse reads a lower
     triangle too, do not amplify it).
     """
-    J, r = PX.shape[:2]
-    idx = _NODE_INDEX[(r, lag)]
-    return PX.reshape(J, -1)[:, idx.ravel()].reshape((J,) + idx.shape)
+    return _k.gather(np.ascontiguousarray(PX), _NODE_INDEX[(PX.shape[1], lag)])
 
 
 class Predictor(NamedTuple):
-    """Constants of :func:`predict_moments` for one state layout (build with :func:`make_predictor`).
-
-    ``Fc0`` with ``dt`` in the three entries that couple velocity into position is the transition
-    applied to the columns of ``PX`` (identity on the lagged block and on the mean column); ``Q`` holds
-    the three parts of the process noise (:func:`.motion.process_noise_terms`) laid out like ``PX``,
-    flattened.
-    """
+    """Constants of :func:`predict_moments` for one state layout (build with :func:`make_predictor`):
+    the rows of the moment matrices (6, or 12 with the lag) and the process noise intensity per joint
+    (the CWNA noise of :func:`.motion.process_noise_terms`, m^2 s^-3)."""
 
     n: int
-    Fc0: np.ndarray     # (n + 1, n + 1)
-    Q: np.ndarray       # (3, J * n * (n + 1))
+    q: np.ndarray       # (J,) float64, contiguous
 
 
 def make_predictor(q: np.ndarray, lag: bool) -> Predictor:
     """:class:`Predictor` for process noise intensities ``q`` (J,) and the plain or lag-augmented state."""
-    n = 12 if lag else 6
-    o = n - 6
-    J = len(q)
-    Q = np.zeros((3, J, n, n + 1))
-    Q[:, :, o:n, o:n] = process_noise_terms(q)
-    return Predictor(n, np.eye(n + 1), Q.reshape(3, -1))
+    return Predictor(12 if lag else 6, np.ascontiguousarray(q, dtype=float))
 
 
 def predict_moments(PX: np.ndarray, dt: float, pred: Predictor) -> np.ndarray:
@@ -113,44 +101,11 @@ def predict_moments(PX: np.ndarray, dt: float, pred: Predictor) -> np.ndarray:
     -------
     ndarray, shape (J, n, n + 1)
         ``F PX Fc + Q(dt)``: ``x -> F x``, ``P -> F P F^T + Q``, the lag's ``C -> C F^T`` and its mean and
-        covariance unchanged (``F = [[I, dt I], [0, I]]``, ``Q`` the CWNA noise of :mod:`.motion`) - the
-        moments the unscented transform of the linear transition returns.
+        covariance unchanged (``F = [[I, dt I], [0, I]]``, ``Q(dt) = q [[dt^3/3 I, dt^2/2 I],
+        [dt^2/2 I, dt I]]`` the CWNA noise of :mod:`.motion`) - the moments the unscented transform of
+        the linear transition returns. Compiled (:func:`fusekin.fusion.kernels.predict`).
     """
-    J, n = PX.shape[:2]
-    o = n - 6
-    Fc = pred.Fc0.copy()
-    Fc[o + 3, o] = Fc[o + 4, o + 1] = Fc[o + 5, o + 2] = dt
-    out = (PX.reshape(J * n, n + 1) @ Fc).reshape(J, n, n + 1)  # columns: C F^T, P F^T
-    out[:, o:o + 3] += dt * out[:, o + 3:n]                       # rows: p += dt v (mean column too)
-    out += (np.array([dt ** 3 / 3.0, dt ** 2 / 2.0, dt]) @ pred.Q).reshape(J, n, n + 1)
-    return out
-
-
-#: Flat indices (row-major 3x3) of the adjugate of a symmetric 3x3 matrix S, read from its lower triangle
-#: only (flat 0, 3, 4, 6, 7, 8): entry k of ``adj(S)`` is ``S[a] S[b] - S[c] S[d]`` with (a, c, b, d) the
-#: rows of this table, in this order so that one product of its halves gives both terms.
-ADJ3 = np.array([
-    [4, 6, 3, 7, 0, 6, 3, 3, 0],    # a
-    [7, 3, 6, 3, 6, 0, 4, 0, 3],    # c
-    [8, 7, 7, 6, 8, 3, 7, 6, 4],    # b
-    [7, 8, 4, 8, 6, 7, 6, 7, 3],    # d
-])
-
-
-def adjugate3(S9: np.ndarray):
-    """Adjugate and determinant of symmetric 3x3 matrices given flattened row-major, shape (..., 9).
-
-    Returns ``adj`` (..., 9) and ``det`` (...,): ``S^-1 = adj / det`` (cofactor expansion along the first
-    column). Only the lower triangle is read (as ``np.linalg.cholesky`` does), so the inverse is that of
-    an exactly symmetric matrix even when rounding has left S slightly asymmetric: a Kalman update with
-    an asymmetric ``S^-1`` would amplify the asymmetry of the covariance from step to step. Closed form,
-    without a LAPACK call per matrix: for the well-conditioned covariances of the filter (a positive
-    definite noise or process-noise part) its rounding is that of a few products.
-    """
-    g = S9[..., ADJ3]
-    ab = g[..., :2, :] * g[..., 2:, :]
-    adj = ab[..., 0, :] - ab[..., 1, :]
-    return adj, (S9[..., None, 0::3] @ adj[..., 0::3, None])[..., 0, 0]
+    return _k.predict(PX, dt, dt ** 3 / 3.0, dt ** 2 / 2.0, pred.q)
 
 
 def update_moments(PX: np.ndarray, z_pad: np.ndarray, R: np.ndarray, gate):
@@ -183,15 +138,12 @@ def update_moments(PX: np.ndarray, z_pad: np.ndarray, R: np.ndarray, gate):
     -----
     ``T = PX[rows of p] - z_pad`` holds ``[Pxz^T | -y]``, so one product ``Pxz^T``-by-``S^-1 T`` updates
     covariance and mean together. ``S^-1 = adj(S) / det(S)`` in closed form (S is symmetric positive
-    definite: its measurement-noise part alone is; :func:`adjugate3`).
+    definite: its measurement-noise part alone is), the adjugate read from the lower triangle of S only
+    (as ``np.linalg.cholesky`` does), so the inverse is that of an exactly symmetric matrix even when
+    rounding has left S slightly asymmetric: a Kalman update with an asymmetric ``S^-1`` would amplify
+    the asymmetry of the covariance from step to step. Compiled (:func:`fusekin.fusion.kernels.update`).
     """
-    J, n = PX.shape[:2]
-    o = n - 6
-    T = PX[:, o:o + 3, :] - z_pad
-    S = T[:, :, o:o + 3] + R
-    adj, det = adjugate3(S.reshape(J, 9))
-    U = adj.reshape(J, 3, 3) @ T                                   # det(S) S^-1 T
-    d2 = (T[:, None, :, n] @ U[:, :, n:])[:, 0, 0] / det
-    accepted = d2 <= gate
-    U *= (accepted / det)[:, None, None]
-    return PX - T[:, :, :n].swapaxes(1, 2) @ U, accepted, d2
+    J = PX.shape[0]
+    if np.ndim(gate) == 0:
+        gate = np.full(J, float(gate))
+    return _k.update(PX, z_pad, R, gate)

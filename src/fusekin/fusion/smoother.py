@@ -25,15 +25,31 @@ The bone-constraint pseudo-measurements are applied at t_k+1 *after* the interva
 update at the node itself (zero time step), whose smoother gain is the identity, so the smoothed state
 of the node is the same before and after it and nothing needs storing for it.
 
-Memory: per output time and joint, m and the state at its end (6 + 6 float64) and G and
-D = Pk - G C^T (6x6 each, stored as float32: they multiply small corrections, see the tests), about
-9.6 kB per output frame for 25 joints.
+Memory (checkpointed, exact): the backward pass needs, per output time and joint, m, the state at the
+interval's end, ``G`` and ``D = Pk - G C^T`` (84 float64, 16.8 kB per output frame for 25 joints). A
+:class:`Chunk` holds them for a run of outputs only; the offline fuser keeps the filter state at the
+start of each run (a checkpoint, every ``max(sqrt(K), CHUNK_MIN)`` outputs) and, in the backward pass,
+re-filters each earlier run from its checkpoint (:func:`fusekin.fusion.engine.fuse_streams`). The same
+steps on the same state give the same bits, so the output is that of the full smoother, for at most one
+more filter pass, in memory that grows with sqrt(K) (plus the outputs) instead of K (Griewank 1992,
+"Achieving logarithmic growth of temporal and spatial complexity in reverse automatic
+differentiation", Optim. Methods Softw. 1(1), the checkpointing idea; here one level).
+
+The gains, the per-node terms and the backward pass are compiled kernels (numba, :mod:`.kernels`'
+conventions), batched over joints.
 """
 from __future__ import annotations
 
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
+
+from fusekin.fusion.kernels import _JIT
+
+#: Fewest output nodes a :class:`Chunk` holds (16.8 kB each for 25 joints): shorter sessions need no
+#: re-filtering at all.
+CHUNK_MIN = 1024
 
 
 class Lag(NamedTuple):
@@ -51,183 +67,189 @@ def lag_of(PX: np.ndarray) -> Lag | None:
     return Lag(PX[..., :6, 12], PX[..., :6, :6], PX[..., :6, 6:12])
 
 
-def _sym_inv3(s):
-    """Inverse of symmetric 3x3 matrices held as a dict {(i, j): array, i >= j} of entries (SoA)."""
-    g = lambda i, j: s[(i, j)] if i >= j else s[(j, i)]
-    c = {(0, 0): g(1, 1) * g(2, 2) - g(2, 1) * g(2, 1), (1, 0): g(2, 1) * g(2, 0) - g(1, 0) * g(2, 2),
-         (2, 0): g(1, 0) * g(2, 1) - g(1, 1) * g(2, 0), (1, 1): g(0, 0) * g(2, 2) - g(2, 0) * g(2, 0),
-         (2, 1): g(1, 0) * g(2, 0) - g(0, 0) * g(2, 1), (2, 2): g(0, 0) * g(1, 1) - g(1, 0) * g(1, 0)}
-    r = 1.0 / (g(0, 0) * c[(0, 0)] + g(1, 0) * c[(1, 0)] + g(2, 0) * c[(2, 0)])
-    return {k: v * r for k, v in c.items()}
+@njit(**_JIT)
+def _inv3_lower(a00, a10, a11, a20, a21, a22):
+    """Inverse of the symmetric 3x3 matrix given by its lower triangle, by its adjugate: the 6 lower
+    entries (i >= j, row-major) of the inverse."""
+    c00 = a11 * a22 - a21 * a21
+    c10 = a21 * a20 - a10 * a22
+    c20 = a10 * a21 - a11 * a20
+    c11 = a00 * a22 - a20 * a20
+    c21 = a10 * a20 - a00 * a21
+    c22 = a00 * a11 - a10 * a10
+    r = 1.0 / (a00 * c00 + a10 * c10 + a20 * c20)
+    return c00 * r, c10 * r, c11 * r, c20 * r, c21 * r, c22 * r
+
+
+@njit(**_JIT)
+def _sym3(t, out):
+    """The symmetric 3x3 of lower entries ``t`` (c00, c10, c11, c20, c21, c22) into ``out``."""
+    out[0, 0], out[1, 0], out[1, 1], out[2, 0], out[2, 1], out[2, 2] = t
+    out[0, 1], out[0, 2], out[1, 2] = out[1, 0], out[2, 0], out[2, 1]
+
+
+@njit(**_JIT)
+def _inv6(P, out):
+    """Inverse of a symmetric positive definite 6x6 (lower triangle read) by 3x3 blocks:
+    ``P = [[A, B], [B^T, D]]``, ``W = A^-1 B``, ``Z = D - B^T W``,
+    ``P^-1 = [[A^-1 + W Z^-1 W^T, -W Z^-1], [-Z^-1 W^T, Z^-1]]``."""
+    Ai = np.empty((3, 3))
+    Zi = np.empty((3, 3))
+    _sym3(_inv3_lower(P[0, 0], P[1, 0], P[1, 1], P[2, 0], P[2, 1], P[2, 2]), Ai)
+    B = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            B[i, j] = P[3 + j, i]
+    W = Ai @ B
+    Z = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            lo, hi = min(i, j), max(i, j)
+            Z[i, j] = P[3 + hi, 3 + lo] - (B[0, i] * W[0, j] + B[1, i] * W[1, j] + B[2, i] * W[2, j])
+    _sym3(_inv3_lower(Z[0, 0], Z[1, 0], Z[1, 1], Z[2, 0], Z[2, 1], Z[2, 2]), Zi)
+    V = W @ Zi
+    for i in range(3):
+        for j in range(i + 1):
+            out[i, j] = out[j, i] = Ai[i, j] + V[i, 0] * W[j, 0] + V[i, 1] * W[j, 1] + V[i, 2] * W[j, 2]
+        for j in range(3):
+            out[3 + i, 3 + j] = Zi[i, j]
+            out[i, 3 + j] = -V[i, j]
+            out[3 + j, i] = -V[i, j]
+
+
+@njit(**_JIT)
+def _spd6_inverse(P):
+    out = np.empty_like(P)
+    for b in range(P.shape[0]):
+        _inv6(P[b], out[b])
+    return out
 
 
 def spd6_inverse(P: np.ndarray) -> np.ndarray:
-    """Inverses of symmetric positive definite 6x6 matrices (..., 6, 6), by 3x3 blocks.
+    """Inverses of symmetric positive definite 6x6 matrices (..., 6, 6), by 3x3 blocks (only the lower
+    triangle of P is read; the 3x3 inverses by their adjugates)."""
+    P = np.asarray(P, dtype=float)
+    return _spd6_inverse(np.ascontiguousarray(P.reshape(-1, 6, 6))).reshape(P.shape)
 
-    ``P = [[A, B], [B^T, D]]``: with ``W = A^-1 B`` and the Schur complement ``Z = D - B^T W``,
-    ``P^-1 = [[A^-1 + W Z^-1 W^T, -W Z^-1], [-Z^-1 W^T, Z^-1]]`` (both pivots are positive definite when
-    P is), the 3x3 inverses by their adjugates. Only the lower triangle of P is read. Computed entry by
-    entry over the whole batch at once (each entry a contiguous array over the leading axes): for
-    the thousands of states of a block of outputs this is several times faster than
-    ``np.linalg.solve``, whose cost is per matrix.
+
+@njit(**_JIT)
+def node_terms(prior, Gt, D, m, xe):
+    """The backward step's operators of one output node from the lag-augmented moments predicted to it
+    (J, 12, 13) (before its constraints): ``G^T = P^-1 C^T`` (P the filtered covariance at the node,
+    C = Cov[x_k-1, x_k]), ``D = Pk - G C^T``, the lagged mean ``m`` and the filtered state ``xe``,
+    written into the (J, 6, 6), (J, 6, 6), (J, 6), (J, 6) arrays given.
+
+    A singular P cannot occur with positive process noise; if it does, its pseudo-inverse keeps the
+    smoother finite.
     """
-    shape = P.shape
-    F = np.moveaxis(P, (-2, -1), (0, 1)).reshape(36, -1)      # one copy, entry-major
-    e = lambda i, j: F[6 * max(i, j) + min(i, j)]
-    Ai = _sym_inv3({(i, j): e(i, j) for i in range(3) for j in range(i + 1)})
-    ai = lambda i, j: Ai[(i, j)] if i >= j else Ai[(j, i)]
-    B = [[e(i, 3 + j) for j in range(3)] for i in range(3)]
-    W = [[ai(i, 0) * B[0][j] + ai(i, 1) * B[1][j] + ai(i, 2) * B[2][j] for j in range(3)] for i in range(3)]
-    Zi = _sym_inv3({(i, j): e(3 + i, 3 + j) - (B[0][i] * W[0][j] + B[1][i] * W[1][j] + B[2][i] * W[2][j])
-                    for i in range(3) for j in range(i + 1)})
-    zi = lambda i, j: Zi[(i, j)] if i >= j else Zi[(j, i)]
-    V = [[W[i][0] * zi(0, j) + W[i][1] * zi(1, j) + W[i][2] * zi(2, j) for j in range(3)] for i in range(3)]
-    out = np.empty((6, 6, F.shape[1]))
-    for i in range(3):
-        for j in range(i + 1):
-            out[i, j] = out[j, i] = ai(i, j) + V[i][0] * W[j][0] + V[i][1] * W[j][1] + V[i][2] * W[j][2]
-            out[3 + i, 3 + j] = out[3 + j, 3 + i] = zi(i, j)
-        for j in range(3):
-            out[i, 3 + j] = out[3 + j, i] = -V[i][j]
-    return np.moveaxis(out.reshape((6, 6) + shape[:-2]), (0, 1), (-2, -1))
+    J = prior.shape[0]
+    Pi = np.empty((6, 6))
+    for j in range(J):
+        X = prior[j]
+        _inv6(X[6:, 6:12], Pi)
+        ok = True
+        for a in range(6):
+            for b in range(6):
+                ok = ok and np.isfinite(Pi[a, b])
+        if not ok:
+            Pi[:] = np.linalg.pinv(np.ascontiguousarray(X[6:, 6:12]))
+        for a in range(6):
+            for b in range(6):
+                s = 0.0
+                for c in range(6):
+                    s += Pi[a, c] * X[b, 6 + c]                  # (P^-1 C^T)[a, b]
+                Gt[j, a, b] = s
+        for a in range(6):
+            for b in range(6):
+                s = 0.0
+                for c in range(6):
+                    s += X[a, 6 + c] * Gt[j, c, b]
+                D[j, a, b] = X[a, b] - s
+            m[j, a] = X[a, 12]
+            xe[j, a] = X[6 + a, 12]
 
 
-def interval_gains(C, Pk, P_end):
-    """Smoother gains of output intervals, vectorised over any leading axes.
+@njit(**_JIT)
+def backward_chunk(Gt, D, m, xe, xs, Ps, k0, pos, cov):
+    """RTS backward steps over the nodes of a chunk, last to first.
 
-    Parameters
-    ----------
-    C, Pk : ndarray, shape (..., 6, 6)
-        Lag cross-covariance and lagged covariance at the end of each interval.
-    P_end : ndarray, shape (..., 6, 6)
-        Filtered covariance at the end of each interval (before the bone constraints).
-
-    Returns
-    -------
-    Gt : ndarray, shape (..., 6, 6)
-        ``G^T = P_end^-1 C^T`` (the transposed gain, the form the backward pass uses).
-    D : ndarray, shape (..., 6, 6)
-        ``Pk - G C^T``: the smoothed covariance is ``D + G P^s G^T`` (symmetric up to rounding; the
-        backward pass does not amplify an asymmetry and its outputs are symmetrised).
+    ``Gt``, ``D``, ``m``, ``xe`` (n, J, ...) are the :func:`node_terms` of nodes ``k0 + 1 .. k0 + n``;
+    ``xs`` (J, 6), ``Ps`` (J, 6, 6) the smoothed state of node ``k0 + n``, overwritten with that of
+    node ``k0``. Writes the smoothed positions and symmetrised position covariances of nodes
+    ``k0 .. k0 + n - 1`` into ``pos`` (K, J, 3) and ``cov`` (K, J, 3, 3):
+    ``x^s_k-1 = m_k + G_k (x^s_k - xe_k)``, ``P^s_k-1 = D_k + G_k P^s_k G_k^T``.
     """
-    Ct = np.swapaxes(C, -1, -2)
-    with np.errstate(all="ignore"):
-        Gt = spd6_inverse(P_end) @ Ct
-    if not np.isfinite(Gt).all():
-        # A singular end covariance cannot occur with positive process noise; if it does, the
-        # pseudo-inverse keeps the smoother finite.
-        Gt = np.linalg.pinv(P_end, hermitian=True) @ Ct
-    return Gt, Pk - C @ Gt
+    n, J = Gt.shape[0], Gt.shape[1]
+    d = np.empty(6)
+    T = np.empty((6, 6))
+    for i in range(n - 1, -1, -1):
+        k = k0 + i
+        for j in range(J):
+            G = Gt[i, j]
+            for a in range(6):
+                d[a] = xs[j, a] - xe[i, j, a]
+            for a in range(6):
+                xs[j, a] = m[i, j, a] + (G[0, a] * d[0] + G[1, a] * d[1] + G[2, a] * d[2]
+                                         + G[3, a] * d[3] + G[4, a] * d[4] + G[5, a] * d[5])
+            for a in range(6):                                   # T = P^s G^T
+                for b in range(6):
+                    s = 0.0
+                    for c in range(6):
+                        s += Ps[j, a, c] * G[c, b]
+                    T[a, b] = s
+            for a in range(6):
+                for b in range(6):
+                    s = 0.0
+                    for c in range(6):
+                        s += G[c, a] * T[c, b]
+                    Ps[j, a, b] = D[i, j, a, b] + s
+            for a in range(3):
+                pos[k, j, a] = xs[j, a]
+                for b in range(3):
+                    cov[k, j, a, b] = 0.5 * (Ps[j, a, b] + Ps[j, b, a])
 
 
-class Intervals:
-    """The smoother's record of the output intervals: what the backward pass needs per output node,
-    and nothing per sensor frame.
+def chunk_length(n_nodes: int) -> int:
+    """Output nodes per chunk of a session of ``n_nodes``: ``max(ceil(sqrt(n)), CHUNK_MIN)``, so that
+    checkpoints and one chunk's record both grow with sqrt(n)."""
+    return max(int(np.ceil(np.sqrt(n_nodes))), CHUNK_MIN)
 
-    Feed it, in node order, the lag-augmented moments (J, 12, 13) predicted to each output node after the
-    first (:meth:`add`); they are buffered and turned into the backward step's operators a block at a
-    time (:func:`interval_gains`, vectorised). Per node and joint it keeps ``G^T`` and ``D`` (float32:
-    they multiply and add small corrections, see the tests), ``e = m_k - x_k-1`` (the lagged mean of node
-    k-1 relative to its filtered state) and the filtered position: about 9 kB per output frame for 25
-    joints.
+
+class Chunk:
+    """The smoother's record of a run of output nodes ``k0 + 1 .. k0 + n`` (:func:`node_terms` of the
+    moments predicted to each, before its constraints): 84 float64 per node and joint.
+
+    Feed it the priors in node order (:meth:`add`), then :meth:`backward`.
     """
 
-    def __init__(self, K: int, J: int, first: int, block: int = 256):
-        self.K, self.J, self.first, self.block = K, J, first, block
-        self.Gt = np.zeros((K, J, 6, 6), np.float32)
-        self.D = np.zeros((K, J, 6, 6), np.float32)
-        self.e = np.zeros((K, J, 6))
-        self.xe = np.zeros((K, J, 3))
-        self.m_first = np.zeros((J, 6))         # m of node first + 1: the first node's own mean
-        self._buf = np.empty((block, J, 12, 13))
-        self._n, self._k0 = 0, first + 1
-        self._prev_xe = None                     # filtered state of the node before the buffered ones
+    def __init__(self, k0: int, size: int, J: int):
+        self.k0, self.n = k0, 0
+        self.Gt = np.empty((size, J, 6, 6))
+        self.D = np.empty((size, J, 6, 6))
+        self.m = np.empty((size, J, 6))
+        self.xe = np.empty((size, J, 6))
+
+    @property
+    def full(self) -> bool:
+        return self.n == len(self.m)
 
     def add(self, prior: np.ndarray):
-        """Record the moments predicted to the next node (before its constraints)."""
-        if self._n == self.block:
-            self._flush()
-        self._buf[self._n] = prior
-        self._n += 1
+        """Record the lag-augmented moments (J, 12, 13) predicted to the next node."""
+        i = self.n
+        node_terms(prior, self.Gt[i], self.D[i], self.m[i], self.xe[i])
+        self.n = i + 1
 
-    def _flush(self):
-        n, k0 = self._n, self._k0
-        if not n:
-            return
-        b = self._buf[:n]
-        sl = slice(k0, k0 + n)
-        self.Gt[sl], self.D[sl] = interval_gains(b[..., :6, 6:12], b[..., :6, :6], b[..., 6:, 6:12])
-        m, xe = b[..., :6, 12], b[..., 6:, 12]
-        e = self.e[sl]
-        e[1:] = m[1:] - xe[:-1]
-        if self._prev_xe is None:               # node k0 - 1 is the first node: e stays 0, m kept apart
-            self.m_first = m[0].copy()
-        else:
-            e[0] = m[0] - self._prev_xe
-        self.xe[sl] = xe[..., :3]
-        self._prev_xe = xe[-1].copy()
-        self._n, self._k0 = 0, k0 + n
+    def backward(self, xs, Ps, pos, cov):
+        """Backward steps from node ``k0 + n`` (smoothed ``xs`` (J, 6), ``Ps`` (J, 6, 6), overwritten
+        with node ``k0``'s) down to node ``k0``, writing nodes ``k0 .. k0 + n - 1`` of ``pos``, ``cov``."""
+        n = self.n
+        backward_chunk(self.Gt[:n], self.D[:n], self.m[:n], self.xe[:n], xs, Ps, self.k0, pos, cov)
 
-    def backward(self, x_last, P_last, out_pos, out_cov):
-        """Backward pass over the nodes, writing smoothed positions and their covariances.
 
-        Parameters
-        ----------
-        x_last, P_last : ndarray, shapes (J, 6), (J, 6, 6)
-            Smoothed state at the last node K-1.
-        out_pos : ndarray, shape (K, J, 3)
-            Written for nodes first..K-1: smoothed positions, m.
-        out_cov : ndarray, shape (K, J, 3, 3)
-            Written likewise: smoothed position covariances, m^2 (symmetrised).
-
-        Returns
-        -------
-        x_first, P_first : ndarray, shapes (J, 6), (J, 6, 6)
-            The smoothed full state at the first node.
-
-        Notes
-        -----
-        One step is two products of 7x7 matrices per joint: with ``d_k = x_k^s - x_k`` (the smoothed
-        minus the filtered state at node k) in ``M_k = [[0, d_k^T], [d_k, P_k^s]]`` and
-        ``A_k = [[1, 0], [0, G_k]]``, ``A_k M_k A_k^T = [[0, (G d)^T], [G d, G P^s G^T]]``, and adding
-        ``[[0, e^T], [e, D_k]]`` gives ``M_k-1``. Only the first three rows of ``[d | P^s]`` are kept per
-        node (positions); the filtered states are added back at the end.
-        """
-        self._flush()
-        K, J, first = self.K, self.J, self.first
-        M = np.zeros((J, 7, 7))
-        M[:, 1:, 1:] = P_last
-        M[:, 1:, 0] = M[:, 0, 1:] = x_last if K - 1 == first else x_last - self._prev_xe
-        self._write(M[None], K - 1, out_pos, out_cov)
-        tmp = np.empty((J, 7, 7))
-        hi = K - 1
-        while hi > first:
-            lo = max(first, hi - self.block)        # steps k = hi .. lo + 1, giving nodes hi - 1 .. lo
-            sl = slice(lo + 1, hi + 1)
-            At = np.zeros((hi - lo, J, 7, 7))       # A^T, so that both products read contiguous rows
-            At[:, :, 0, 0] = 1.0
-            At[:, :, 1:, 1:] = self.Gt[sl]
-            A = np.ascontiguousarray(np.swapaxes(At, -1, -2))
-            Ms = np.zeros((hi - lo, J, 7, 7))
-            Ms[:, :, 1:, 1:] = self.D[sl]
-            Ms[:, :, 1:, 0] = Ms[:, :, 0, 1:] = self.e[sl]
-            for i in range(hi - lo - 1, -1, -1):
-                np.matmul(A[i], M, out=tmp)
-                M = np.add(np.matmul(tmp, At[i]), Ms[i], out=Ms[i])
-            if lo == first and K - 1 > first:
-                Ms[0, :, 1:, 0] += self.m_first     # the first node's mean is absolute, not a deviation
-            self._write(Ms, lo, out_pos, out_cov)
-            hi = lo
-        Ps = M[:, 1:, 1:]
-        return M[:, 1:, 0].copy(), 0.5 * (Ps + np.swapaxes(Ps, -1, -2))
-
-    def _write(self, Ms, lo, out_pos, out_cov):
-        """Smoothed positions and symmetrised position covariances of nodes lo, lo + 1, ... from M."""
-        hi = lo + len(Ms)
-        out_pos[lo:hi] = Ms[:, :, 1:4, 0]
-        if lo == self.first:
-            out_pos[lo + 1:hi] += self.xe[lo + 1:hi]
-        else:
-            out_pos[lo:hi] += self.xe[lo:hi]
-        P = Ms[:, :, 1:4, 1:4]
-        out_cov[lo:hi] = 0.5 * (P + np.swapaxes(P, -1, -2))
+def start_backward(lag: Lag, k: int, pos, cov):
+    """The smoothed state of the last node ``k`` (the lag carried since it: its state given all the data)
+    as the start of the backward pass (copies ``xs`` (J, 6), ``Ps`` (J, 6, 6)); writes node ``k``."""
+    xs, Ps = np.array(lag.m), np.array(lag.Pk)
+    pos[k] = xs[:, :3]
+    cov[k] = 0.5 * (Ps[:, :3, :3] + np.swapaxes(Ps[:, :3, :3], -1, -2))
+    return xs, Ps

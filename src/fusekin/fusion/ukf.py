@@ -37,12 +37,13 @@ from typing import NamedTuple
 import numpy as np
 
 from fusekin.fusion import constraints as _con
+from fusekin.fusion import kernels as _k
 from fusekin.fusion import reacquire as _rq
 from fusekin.fusion import smoother as _sm
 from fusekin.fusion.moments import Predictor, make_predictor, moments, node_moments, predict_moments, update_moments
 from fusekin.fusion.motion import MotionModel, load_motion_model
 from fusekin.fusion.noise import NoiseModel, lab_measurements, load_noise_model
-from fusekin.fusion.sigma_points import SigmaWeights, guarded_cholesky, merwe_weights
+from fusekin.fusion.sigma_points import SigmaWeights, merwe_weights
 from fusekin.fusion.visibility import capsule_exclusion, occluded_joints
 from fusekin.models import kinect_model
 
@@ -98,6 +99,8 @@ class FilterModel:
     unconfirmed_var : float
         ``unconfirmed_position_sd ** 2``, m^2: the least position variance per axis of a joint
         re-acquired from one sensor and not yet confirmed by another (0: no such bookkeeping).
+    bone_pairs, bone_len : ndarray of int (B, 2), ndarray (B,)
+        ``batches`` one after the other (the order :func:`constrain_moments` applies the bones in).
     """
 
     params: FusionParams
@@ -115,6 +118,8 @@ class FilterModel:
     nobody: np.ndarray = field(default=None, repr=False)
     lost_var3: float = np.inf
     unconfirmed_var: float = 0.0
+    bone_pairs: np.ndarray = field(default=None, repr=False)
+    bone_len: np.ndarray = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -162,14 +167,16 @@ def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True
     w12 = merwe_weights(12, mm.alpha, mm.beta, mm.kappa)
     nobody = np.zeros(len(km.joints), dtype=bool)
     nobody.flags.writeable = False
+    batches = tuple((bones[b], lengths[keep][b]) for b in _con.bone_batches(bones))
     return FilterModel(
-        params=params, R_cam=R, t_cam=t, bones=bones, lengths=lengths[keep],
-        batches=tuple((bones[b], lengths[keep][b]) for b in _con.bone_batches(bones)),
+        params=params, R_cam=R, t_cam=t, bones=bones, lengths=lengths[keep], batches=batches,
         w12=w12,
         q=mm.q, exclude=capsule_exclusion(params.noise.capsule_bones, len(km.joints)),
         track_lag=track_lag, predictor=make_predictor(mm.q, track_lag), bone_terms=_con.bone_terms(w12),
         nobody=nobody, lost_var3=3.0 * mm.lost_position_sd ** 2,
         unconfirmed_var=(mm.unconfirmed_position_sd ** 2 if len(R) > 1 else 0.0),
+        bone_pairs=np.concatenate([b for b, _ in batches] + [np.zeros((0, 2), np.int64)]).astype(np.int64),
+        bone_len=np.concatenate([v for _, v in batches] + [np.zeros(0)]),
     )
 
 
@@ -407,18 +414,14 @@ def _measure(state: FilterState, ev: Measurement, frame: Frame, model: FilterMod
     nm = model.params.noise
     s = ev.sensor
     PX, late, t = _predict(state, ev.t, model)
-    if nm.occlusion and state.hidden[s]:
-        hidden = state.occluded[s]
-        R = np.where(hidden[:, None, None], frame.R_hidden, frame.R)
-        occ = hidden & frame.tracked
-    else:
-        R, occ = frame.R, model.nobody
-    # A lost joint (an outage, a long NotTracked run) has no estimate the visibility model could judge
-    # its measurement by: weigh the re-acquiring measurement as occluded, and look again at the next tick.
+    # The visibility found at the last tick inflates the noise of the hidden Tracked joints. A lost
+    # joint (an outage, a long NotTracked run) has no estimate the visibility model could judge its
+    # measurement by: weigh the re-acquiring measurement as occluded, and look again at the next tick.
+    R, occ, lost, any_lost = _k.measurement_noise(
+        PX, frame.R, frame.R_hidden, state.occluded[s], bool(nm.occlusion and state.hidden[s]), frame.tracked,
+        frame.usable, model.lost_var3, nm.occluded_scale ** 2)
     vis_t, reacq, reacq_t = state.vis_t, state.reacq, state.reacq_t
-    lost = frame.usable & (PX[:, -6, -7] + PX[:, -5, -6] + PX[:, -4, -5] > model.lost_var3)
-    if lost.any():
-        R = np.where(lost[:, None, None], R * nm.occluded_scale ** 2, R)
+    if any_lost:
         vis_t = -np.inf
         if model.unconfirmed_var > 0:
             reacq, reacq_t = _rq.mark(lost, s, t, reacq, reacq_t)
@@ -438,16 +441,11 @@ def _measure(state: FilterState, ev: Measurement, frame: Frame, model: FilterMod
 def constrain_moments(PX6: np.ndarray, model: FilterModel) -> np.ndarray:
     """Apply the bone-length pseudo-measurements to moment matrices ``[P | x]`` (J, 6, 7), in the
     joint-disjoint batches of the model (:mod:`.constraints`); returns a new array."""
-    PX6 = PX6.copy()
     if not len(model.bones):
-        return PX6
+        return PX6.copy()
     mm = model.params.motion
-    var = mm.bone_length_sd ** 2
-    for pairs, lengths in model.batches:
-        G = PX6[pairs]
-        L = guarded_cholesky(G[..., :6], mm.variance_floor)
-        PX6[pairs] += _con.bone_update(G, L, lengths, var, model.bone_terms)[0]
-    return PX6
+    return _con.apply_bones(PX6, model.bone_pairs, model.bone_len, mm.bone_length_sd ** 2, mm.variance_floor,
+                            model.bone_terms)[0]
 
 
 def apply_constraints(x: np.ndarray, P: np.ndarray, model: FilterModel):

@@ -1,0 +1,306 @@
+"""Compiled kernels of the filter's hot path (numba), batched over joints: the prediction, the noise
+the measurement update uses (visibility inflation, lost joints), the update with its chi-square gate,
+the restart of the moments at a tick, the bone-length pseudo-measurements and the visibility test.
+
+Why compiled: each filter step is a few hundred flops per joint; as numpy it was a dozen array calls
+of about 1 us each plus stacked small matrix products (issue #15: 146 us per fused frame for filter +
+smoother, the floor of that formulation). A loop over joints compiled by numba does the same
+arithmetic without the per-call overhead. The algebra and its derivations are documented where the
+public functions live (:mod:`.moments`, :mod:`.constraints`, :mod:`.visibility`); these kernels are
+their only implementation.
+
+Conventions: ``cache=True`` (compiled on the first call of a session and cached on disk beside this
+module, so later sessions load it), nothing compiles at import; no ``fastmath`` (IEEE arithmetic:
+results equal the former numpy code's up to the order of a few additions). Inputs are never written:
+every kernel returns new arrays.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True)
+_EPS = 1e-18
+
+
+@njit(**_JIT)
+def predict(PX, dt, c3, c2, q):
+    """``F PX Fc + Q(dt)`` of :func:`fusekin.fusion.moments.predict_moments` (``c3 = dt^3/3``,
+    ``c2 = dt^2/2``, ``q`` (J,) the CWNA intensities); returns a new (J, n, n + 1) array."""
+    J, n, m = PX.shape
+    o = n - 6
+    out = np.empty_like(PX)
+    for j in range(J):
+        for i in range(n):
+            for k in range(m):
+                v = PX[j, i, k]
+                if o <= k < o + 3:
+                    v = v + PX[j, i, k + 3] * dt          # columns: C F^T, P F^T
+                out[j, i, k] = v
+        for i in range(o, o + 3):
+            for k in range(m):
+                out[j, i, k] += dt * out[j, i + 3, k]     # rows: p += dt v (mean column too)
+        qj = q[j]
+        for a in range(3):
+            out[j, o + a, o + a] += c3 * qj
+            out[j, o + a, o + 3 + a] += c2 * qj
+            out[j, o + 3 + a, o + a] += c2 * qj
+            out[j, o + 3 + a, o + 3 + a] += dt * qj
+    return out
+
+
+@njit(**_JIT)
+def measurement_noise(PX, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2):
+    """The covariance each joint's measurement is weighed with (:func:`fusekin.fusion.ukf.step`).
+
+    ``R_hidden`` where ``use_hidden`` and the joint is ``hidden`` (the last visibility evaluation), and
+    ``scale2`` times that where the joint is lost (usable, predicted position trace above
+    ``lost_var3``). Returns ``R`` (J, 3, 3) new, ``occluded`` (hidden and tracked), ``lost`` (J,) and
+    whether any joint is lost.
+    """
+    J, n = PX.shape[0], PX.shape[1]
+    o = n - 6
+    Rout = np.empty_like(R)
+    occ = np.zeros(J, np.bool_)
+    lost = np.zeros(J, np.bool_)
+    any_lost = False
+    for j in range(J):
+        h = use_hidden and hidden[j]
+        occ[j] = h and tracked[j]
+        lj = usable[j] and (PX[j, o, o] + PX[j, o + 1, o + 1] + PX[j, o + 2, o + 2] > lost_var3)
+        lost[j] = lj
+        any_lost = any_lost or lj
+        for a in range(3):
+            for b in range(3):
+                v = R_hidden[j, a, b] if h else R[j, a, b]
+                Rout[j, a, b] = v * scale2 if lj else v
+    return Rout, occ, lost, any_lost
+
+
+#: Flat indices (row-major 3x3) of the adjugate of a symmetric 3x3 matrix read from its lower triangle:
+#: entry k of ``adj(S)`` is ``S[a] S[b] - S[c] S[d]`` with (a, c, b, d) the rows of this table.
+ADJ3 = np.array([
+    [4, 6, 3, 7, 0, 6, 3, 3, 0],    # a
+    [7, 3, 6, 3, 6, 0, 4, 0, 3],    # c
+    [8, 7, 7, 6, 8, 3, 7, 6, 4],    # b
+    [7, 8, 4, 8, 6, 7, 6, 7, 3],    # d
+])
+
+
+@njit(**_JIT)
+def update(PX, z_pad, R, gate):
+    """The gated Kalman update of :func:`fusekin.fusion.moments.update_moments` (same arguments);
+    returns new moments, ``accepted`` (J,) and ``d2`` (J,)."""
+    J, n = PX.shape[0], PX.shape[1]
+    o = n - 6
+    out = PX.copy()
+    accepted = np.zeros(J, np.bool_)
+    d2 = np.empty(J)
+    T = np.empty((3, n + 1))
+    U = np.empty((3, n + 1))
+    S = np.empty(9)
+    adj = np.empty(9)
+    for j in range(J):
+        for a in range(3):
+            for k in range(n + 1):
+                T[a, k] = PX[j, o + a, k] - z_pad[j, a, k]
+            for b in range(3):
+                S[3 * a + b] = T[a, o + b] + R[j, a, b]
+        for k in range(9):
+            adj[k] = S[ADJ3[0, k]] * S[ADJ3[2, k]] - S[ADJ3[1, k]] * S[ADJ3[3, k]]
+        det = S[0] * adj[0] + S[3] * adj[3] + S[6] * adj[6]
+        for a in range(3):
+            for k in range(n + 1):
+                U[a, k] = adj[3 * a] * T[0, k] + adj[3 * a + 1] * T[1, k] + adj[3 * a + 2] * T[2, k]
+        dj = (T[0, n] * U[0, n] + T[1, n] * U[1, n] + T[2, n] * U[2, n]) / det
+        d2[j] = dj
+        if not dj <= gate[j]:
+            continue
+        accepted[j] = True
+        f = 1.0 / det
+        for a in range(3):
+            for k in range(n + 1):
+                U[a, k] *= f
+        for i in range(n):
+            for k in range(n + 1):
+                out[j, i, k] = PX[j, i, k] - (T[0, i] * U[0, k] + T[1, i] * U[1, k] + T[2, i] * U[2, k])
+    return out, accepted, d2
+
+
+@njit(**_JIT)
+def gather(PX, idx):
+    """``PX.reshape(J, -1)[:, idx]`` for a (m, m + 1) table of flat indices (:func:`.moments.node_moments`)."""
+    J = PX.shape[0]
+    flat = PX.reshape(J, -1)
+    m, m1 = idx.shape
+    out = np.empty((J, m, m1))
+    for j in range(J):
+        for a in range(m):
+            for b in range(m1):
+                out[j, a, b] = flat[j, idx[a, b]]
+    return out
+
+
+@njit(**_JIT)
+def _cholesky6(P, L):
+    """Lower Cholesky factor of the 6x6 ``P`` (lower triangle read) into ``L``; False if not positive
+    definite."""
+    for i in range(6):
+        for k in range(6):
+            L[i, k] = 0.0
+    for k in range(6):
+        s = P[k, k]
+        for m in range(k):
+            s -= L[k, m] * L[k, m]
+        if not s > 0.0:
+            return False
+        L[k, k] = np.sqrt(s)
+        for i in range(k + 1, 6):
+            s = P[i, k]
+            for m in range(k):
+                s -= L[i, m] * L[k, m]
+            L[i, k] = s / L[k, k]
+    return True
+
+
+@njit(**_JIT)
+def _guarded_cholesky6(P, floor, L):
+    """:func:`fusekin.fusion.sigma_points.guarded_cholesky` of one 6x6 matrix: repaired (symmetrised,
+    eigenvalues floored) when not positive definite."""
+    if _cholesky6(P, L):
+        return
+    A = np.zeros((6, 6))
+    for i in range(6):
+        for k in range(6):
+            v = 0.5 * (P[i, k] + P[k, i])
+            A[i, k] = v if np.isfinite(v) else 0.0
+    w, V = np.linalg.eigh(A)
+    for i in range(6):
+        for k in range(6):
+            s = 0.0
+            for m in range(6):
+                s += V[i, m] * max(w[m], floor) * V[k, m]
+            A[i, k] = s
+    _cholesky6(A, L)
+
+
+@njit(**_JIT)
+def bones(PX6, pairs, lengths, var, floor, gram, wm, wc, c):
+    """Bone-length pseudo-measurements of :func:`fusekin.fusion.constraints.bone_update`, applied bone
+    after bone in the order of ``pairs`` (B, 2) (the joint-disjoint batches one after the other, so the
+    same as updating each batch at once); ``gram``, ``wm`` (the mean weights, column 0 of
+    ``BoneTerms.mix``), ``wc`` and ``c`` from :class:`~fusekin.fusion.constraints.BoneTerms`.
+
+    Returns new (J, 6, 7) moments and the residual per bone (m).
+    """
+    out = PX6.copy()
+    B = pairs.shape[0]
+    res = np.empty(B)
+    L = np.empty((2, 6, 6))
+    Y = np.empty((4, 3))
+    gm = np.empty(16)
+    h = np.empty(14)
+    a = np.empty((2, 6))
+    for bi in range(B):
+        for side in range(2):
+            _guarded_cholesky6(out[pairs[bi, side], :, :6], floor, L[side])
+        for side in range(2):
+            jn, jo = pairs[bi, side], pairs[bi, 1 - side]
+            for r in range(3):
+                Y[0, r], Y[1, r], Y[2, r] = L[side, r, 0], L[side, r, 1], L[side, r, 2]
+                Y[3, r] = out[jn, r, 6] - out[jo, r, 6]     # the bone vector seen from this joint
+            for p in range(4):
+                for q in range(4):
+                    gm[4 * p + q] = Y[p, 0] * Y[q, 0] + Y[p, 1] * Y[q, 1] + Y[p, 2] * Y[q, 2]
+            for k in range(7):
+                s = 0.0
+                for f in range(16):
+                    s += gm[f] * gram[f, k]
+                h[7 * side + k] = np.sqrt(s)
+        zbar = 0.0
+        for k in range(14):
+            zbar += h[k] * wm[k]
+        sw = 0.0
+        for k in range(14):
+            dv = h[k] - zbar
+            sw += dv * dv * wc[k]
+        S = sw + var
+        k_ = c / S
+        resid = lengths[bi] - zbar
+        res[bi] = resid
+        for side in range(2):
+            for r in range(6):
+                a[side, r] = (L[side, r, 0] * (h[7 * side] - h[7 * side + 3])
+                              + L[side, r, 1] * (h[7 * side + 1] - h[7 * side + 4])
+                              + L[side, r, 2] * (h[7 * side + 2] - h[7 * side + 5]))
+        for side in range(2):
+            jn = pairs[bi, side]
+            for r in range(6):
+                for col in range(6):
+                    out[jn, r, col] += a[side, r] * (a[side, col] * (-c * k_))
+                out[jn, r, 6] += a[side, r] * (resid * k_)
+    return out, res
+
+
+@njit(**_JIT)
+def occluded(eyes, pos, capsule_bones, radii, exclude, margin):
+    """The visibility test of :func:`fusekin.fusion.visibility.occluded_joints` (same arguments, arrays);
+    returns bool (S, J)."""
+    S, J, C = eyes.shape[0], pos.shape[0], capsule_bones.shape[0]
+    qa = np.empty((C, 3))
+    d2 = np.empty((C, 3))
+    e = np.empty(C)
+    for c in range(C):
+        for k in range(3):
+            qa[c, k] = pos[capsule_bones[c, 0], k]
+            d2[c, k] = pos[capsule_bones[c, 1], k] - qa[c, k]
+        e[c] = max(d2[c, 0] * d2[c, 0] + d2[c, 1] * d2[c, 1] + d2[c, 2] * d2[c, 2], _EPS)
+    skip = np.empty((J, C), np.bool_)
+    for j in range(J):
+        p0, p1, p2 = pos[j, 0], pos[j, 1], pos[j, 2]
+        pp = p0 * p0 + p1 * p1 + p2 * p2
+        for c in range(C):
+            # A joint inside a capsule lies within that body part: that capsule cannot hide it.
+            pq = p0 * qa[c, 0] + p1 * qa[c, 1] + p2 * qa[c, 2]
+            qq = qa[c, 0] * qa[c, 0] + qa[c, 1] * qa[c, 1] + qa[c, 2] * qa[c, 2]
+            wd = (p0 * d2[c, 0] + p1 * d2[c, 1] + p2 * d2[c, 2]) - (
+                qa[c, 0] * d2[c, 0] + qa[c, 1] * d2[c, 1] + qa[c, 2] * d2[c, 2])
+            u = min(max(wd / e[c], 0.0), 1.0)
+            inside = (pp - 2.0 * pq + qq) - u * (2.0 * wd - u * e[c]) < radii[c] * radii[c]
+            skip[j, c] = exclude[j, c] or inside
+    out = np.zeros((S, J), np.bool_)
+    for s in range(S):
+        for j in range(J):
+            out[s, j] = _sight_blocked(eyes[s], pos[j], qa, d2, e, radii, skip[j], margin)
+    return out
+
+
+@njit(**_JIT)
+def _sight_blocked(eye, p, qa, d2, e, radii, skip, margin):
+    """Whether the sight segment eye -> p (shortened by margin at p) passes within a capsule's radius
+    (clamped segment-segment distance, Ericson 2005, sec. 5.1.9, expanded in dot products)."""
+    r0, r1, r2_ = p[0] - eye[0], p[1] - eye[1], p[2] - eye[2]
+    length = np.sqrt(r0 * r0 + r1 * r1 + r2_ * r2_)
+    kept = max(length - margin, 0.0)
+    sc = kept / max(length, _EPS)
+    a0, a1, a2 = r0 * sc, r1 * sc, r2_ * sc
+    a = max(kept * kept, _EPS)
+    for c in range(qa.shape[0]):
+        if skip[c]:
+            continue
+        w0, w1, w2 = eye[0] - qa[c, 0], eye[1] - qa[c, 1], eye[2] - qa[c, 2]
+        f = w0 * d2[c, 0] + w1 * d2[c, 1] + w2 * d2[c, 2]
+        rr = w0 * w0 + w1 * w1 + w2 * w2
+        cc = a0 * w0 + a1 * w1 + a2 * w2
+        b = a0 * d2[c, 0] + a1 * d2[c, 1] + a2 * d2[c, 2]
+        ec = e[c]
+        # Parallel segments (denom ~ 0): any s in [0, 1] is a valid start; the floor keeps it finite.
+        s = min(max((b * f - cc * ec) / max(a * ec - b * b, _EPS), 0.0), 1.0)
+        t = (b * s + f) / ec
+        t_cl = min(max(t, 0.0), 1.0)
+        if t_cl != t:
+            s = min(max((t_cl * b - cc) / a, 0.0), 1.0)
+        dist2 = rr + s * (s * a + 2.0 * (cc - t_cl * b)) + t_cl * (t_cl * ec - 2.0 * f)
+        if dist2 < radii[c] * radii[c]:
+            return True
+    return False
