@@ -1,5 +1,6 @@
 """Compiled kernels of the filter's hot path (numba), batched over joints: the prediction, the noise
-the measurement update uses (visibility inflation, lost joints), the update with its chi-square gate,
+the measurement update uses (visibility inflation, lost joints), the update with its chi-square gate
+(and the three in one call, :func:`measure`),
 the restart of the moments at a tick, the bone-length pseudo-measurements and the visibility test.
 
 Why compiled: each filter step is a few hundred flops per joint; as numpy it was a dozen array calls
@@ -19,62 +20,54 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = dict(cache=True, nogil=True)
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
 _EPS = 1e-18
+
+
+@njit(**_JIT)
+def _predict_joint(PX, out, j, dt, c3, c2, qj):
+    """Row ``j`` of :func:`predict` (``out[j]`` holds a copy of ``PX[j]``)."""
+    n, m = PX.shape[1], PX.shape[2]
+    o = n - 6
+    for i in range(n):
+        for k in range(o, o + 3):
+            out[j, i, k] += PX[j, i, k + 3] * dt          # columns: C F^T, P F^T
+    for i in range(o, o + 3):
+        for k in range(m):
+            out[j, i, k] += dt * out[j, i + 3, k]         # rows: p += dt v (mean column too)
+    for a in range(3):
+        out[j, o + a, o + a] += c3 * qj
+        out[j, o + a, o + 3 + a] += c2 * qj
+        out[j, o + 3 + a, o + a] += c2 * qj
+        out[j, o + 3 + a, o + 3 + a] += dt * qj
 
 
 @njit(**_JIT)
 def predict(PX, dt, c3, c2, q):
     """``F PX Fc + Q(dt)`` of :func:`fusekin.fusion.moments.predict_moments` (``c3 = dt^3/3``,
     ``c2 = dt^2/2``, ``q`` (J,) the CWNA intensities); returns a new (J, n, n + 1) array."""
-    J, n, m = PX.shape
-    o = n - 6
-    out = np.empty_like(PX)
-    for j in range(J):
-        for i in range(n):
-            for k in range(m):
-                v = PX[j, i, k]
-                if o <= k < o + 3:
-                    v = v + PX[j, i, k + 3] * dt          # columns: C F^T, P F^T
-                out[j, i, k] = v
-        for i in range(o, o + 3):
-            for k in range(m):
-                out[j, i, k] += dt * out[j, i + 3, k]     # rows: p += dt v (mean column too)
-        qj = q[j]
-        for a in range(3):
-            out[j, o + a, o + a] += c3 * qj
-            out[j, o + a, o + 3 + a] += c2 * qj
-            out[j, o + 3 + a, o + a] += c2 * qj
-            out[j, o + 3 + a, o + 3 + a] += dt * qj
+    out = PX.copy()
+    for j in range(PX.shape[0]):
+        _predict_joint(PX, out, j, dt, c3, c2, q[j])
     return out
 
 
 @njit(**_JIT)
-def measurement_noise(PX, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2):
-    """The covariance each joint's measurement is weighed with (:func:`fusekin.fusion.ukf.step`).
-
-    ``R_hidden`` where ``use_hidden`` and the joint is ``hidden`` (the last visibility evaluation), and
-    ``scale2`` times that where the joint is lost (usable, predicted position trace above
-    ``lost_var3``). Returns ``R`` (J, 3, 3) new, ``occluded`` (hidden and tracked), ``lost`` (J,) and
-    whether any joint is lost.
-    """
-    J, n = PX.shape[0], PX.shape[1]
-    o = n - 6
-    Rout = np.empty_like(R)
-    occ = np.zeros(J, np.bool_)
-    lost = np.zeros(J, np.bool_)
-    any_lost = False
-    for j in range(J):
-        h = use_hidden and hidden[j]
-        occ[j] = h and tracked[j]
-        lj = usable[j] and (PX[j, o, o] + PX[j, o + 1, o + 1] + PX[j, o + 2, o + 2] > lost_var3)
-        lost[j] = lj
-        any_lost = any_lost or lj
-        for a in range(3):
-            for b in range(3):
-                v = R_hidden[j, a, b] if h else R[j, a, b]
-                Rout[j, a, b] = v * scale2 if lj else v
-    return Rout, occ, lost, any_lost
+def _noise_joint(PX, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2, Rout, occ, lost):
+    """The covariance joint ``j``'s measurement is weighed with (:func:`fusekin.fusion.ukf.step`), into
+    ``Rout[j]``: ``R_hidden`` where ``use_hidden`` and the joint is ``hidden`` (the last visibility
+    evaluation), and ``scale2`` times that where the joint is lost (usable, predicted position trace
+    above ``lost_var3``); sets ``occ[j]`` (hidden and tracked) and ``lost[j]``, and returns the latter."""
+    o = PX.shape[1] - 6
+    h = use_hidden and hidden[j]
+    occ[j] = h and tracked[j]
+    lj = usable[j] and (PX[j, o, o] + PX[j, o + 1, o + 1] + PX[j, o + 2, o + 2] > lost_var3)
+    lost[j] = lj
+    for a in range(3):
+        for b in range(3):
+            v = R_hidden[j, a, b] if h else R[j, a, b]
+            Rout[j, a, b] = v * scale2 if lj else v
+    return lj
 
 
 #: Flat indices (row-major 3x3) of the adjugate of a symmetric 3x3 matrix read from its lower triangle:
@@ -88,35 +81,24 @@ ADJ3 = np.array([
 
 
 @njit(**_JIT)
-def update(PX, z_pad, R, gate):
-    """The gated Kalman update of :func:`fusekin.fusion.moments.update_moments` (same arguments);
-    returns new moments, ``accepted`` (J,) and ``d2`` (J,)."""
-    J, n = PX.shape[0], PX.shape[1]
+def _update_joint(PX, j, z_pad, R, gate, out, T, U, S, adj):
+    """Row ``j`` of :func:`update` into ``out[j]`` (which holds a copy of ``PX[j]``); T, U (3, n + 1),
+    S, adj (9,) scratch. Returns ``d2``; the joint is accepted when ``d2 <= gate[j]``."""
+    n = PX.shape[1]
     o = n - 6
-    out = PX.copy()
-    accepted = np.zeros(J, np.bool_)
-    d2 = np.empty(J)
-    T = np.empty((3, n + 1))
-    U = np.empty((3, n + 1))
-    S = np.empty(9)
-    adj = np.empty(9)
-    for j in range(J):
-        for a in range(3):
-            for k in range(n + 1):
-                T[a, k] = PX[j, o + a, k] - z_pad[j, a, k]
-            for b in range(3):
-                S[3 * a + b] = T[a, o + b] + R[j, a, b]
-        for k in range(9):
-            adj[k] = S[ADJ3[0, k]] * S[ADJ3[2, k]] - S[ADJ3[1, k]] * S[ADJ3[3, k]]
-        det = S[0] * adj[0] + S[3] * adj[3] + S[6] * adj[6]
-        for a in range(3):
-            for k in range(n + 1):
-                U[a, k] = adj[3 * a] * T[0, k] + adj[3 * a + 1] * T[1, k] + adj[3 * a + 2] * T[2, k]
-        dj = (T[0, n] * U[0, n] + T[1, n] * U[1, n] + T[2, n] * U[2, n]) / det
-        d2[j] = dj
-        if not dj <= gate[j]:
-            continue
-        accepted[j] = True
+    for a in range(3):
+        for k in range(n + 1):
+            T[a, k] = PX[j, o + a, k] - z_pad[j, a, k]
+        for b in range(3):
+            S[3 * a + b] = T[a, o + b] + R[j, a, b]
+    for k in range(9):
+        adj[k] = S[ADJ3[0, k]] * S[ADJ3[2, k]] - S[ADJ3[1, k]] * S[ADJ3[3, k]]
+    det = S[0] * adj[0] + S[3] * adj[3] + S[6] * adj[6]
+    for a in range(3):
+        for k in range(n + 1):
+            U[a, k] = adj[3 * a] * T[0, k] + adj[3 * a + 1] * T[1, k] + adj[3 * a + 2] * T[2, k]
+    dj = (T[0, n] * U[0, n] + T[1, n] * U[1, n] + T[2, n] * U[2, n]) / det
+    if dj <= gate[j]:
         f = 1.0 / det
         for a in range(3):
             for k in range(n + 1):
@@ -124,7 +106,59 @@ def update(PX, z_pad, R, gate):
         for i in range(n):
             for k in range(n + 1):
                 out[j, i, k] = PX[j, i, k] - (T[0, i] * U[0, k] + T[1, i] * U[1, k] + T[2, i] * U[2, k])
+    return dj
+
+
+@njit(**_JIT)
+def update(PX, z_pad, R, gate):
+    """The gated Kalman update of :func:`fusekin.fusion.moments.update_moments` (same arguments);
+    returns new moments, ``accepted`` (J,) and ``d2`` (J,)."""
+    J, n = PX.shape[0], PX.shape[1]
+    out = PX.copy()
+    accepted = np.zeros(J, np.bool_)
+    d2 = np.empty(J)
+    T, U, S, adj = np.empty((3, n + 1)), np.empty((3, n + 1)), np.empty(9), np.empty(9)
+    for j in range(J):
+        d2[j] = _update_joint(PX, j, z_pad, R, gate, out, T, U, S, adj)
+        accepted[j] = d2[j] <= gate[j]
     return out, accepted, d2
+
+
+@njit(**_JIT)
+def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, usable, gate, lost_var3, scale2,
+            stop):
+    """One measurement step in one call: :func:`predict` (``dt > 0``), the noise of each joint
+    (:func:`_noise_joint`) and :func:`update` - unless ``stop`` is 2, or 1 and a joint is lost (the
+    caller's re-acquisition bookkeeping must come before the update).
+
+    Returns ``PX`` (posterior, or the prior when stopped), ``R`` used, ``occluded``, ``lost``, whether
+    any joint is lost, ``updated`` (False: stopped), ``accepted`` and ``d2`` (0 where not usable).
+    """
+    J, n = PX.shape[0], PX.shape[1]
+    prior = PX.copy()
+    if dt > 0:
+        for j in range(J):
+            _predict_joint(PX, prior, j, dt, c3, c2, q[j])
+    Rout = np.empty_like(R)
+    occ = np.zeros(J, np.bool_)
+    lost = np.zeros(J, np.bool_)
+    any_lost = False
+    for j in range(J):
+        if _noise_joint(prior, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2, Rout, occ,
+                        lost):
+            any_lost = True
+    accepted = np.zeros(J, np.bool_)
+    d2 = np.zeros(J)
+    if stop == 2 or (stop == 1 and any_lost):
+        return prior, Rout, occ, lost, any_lost, False, accepted, d2
+    out = prior.copy()
+    T, U, S, adj = np.empty((3, n + 1)), np.empty((3, n + 1)), np.empty(9), np.empty(9)
+    for j in range(J):
+        dj = _update_joint(prior, j, z_pad, Rout, gate, out, T, U, S, adj)
+        accepted[j] = dj <= gate[j]
+        if usable[j]:
+            d2[j] = dj
+    return out, Rout, occ, lost, any_lost, True, accepted, d2
 
 
 @njit(**_JIT)

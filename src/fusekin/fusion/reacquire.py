@@ -41,6 +41,8 @@ def sensor_returns(usable, reacq, reacq_t, seen: tuple, s: int, t: float, absent
     ``seen`` is the time of each sensor's last frame (-inf: none yet; a sensor's first frame is not a
     return). Returns ``reacq, reacq_t, seen``.
     """
+    if not t - seen[s] > absent_s:          # the common case: the sensor was not away
+        return reacq, reacq_t, seen[:s] + (t,) + seen[s + 1:]
     others = [seen[i] if i != s else -np.inf for i in range(len(seen))]
     if t - seen[s] > absent_s and np.isfinite(seen[s]) and max(others) > seen[s]:
         was = np.full(usable.shape[0], -1) if reacq is None else reacq

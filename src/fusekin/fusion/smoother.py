@@ -89,25 +89,28 @@ def _sym3(t, out):
 
 
 @njit(**_JIT)
-def _inv6(P, out):
+def _mul3(A, B, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(**_JIT)
+def _inv6(P, out, work):
     """Inverse of a symmetric positive definite 6x6 (lower triangle read) by 3x3 blocks:
     ``P = [[A, B], [B^T, D]]``, ``W = A^-1 B``, ``Z = D - B^T W``,
-    ``P^-1 = [[A^-1 + W Z^-1 W^T, -W Z^-1], [-Z^-1 W^T, Z^-1]]``."""
-    Ai = np.empty((3, 3))
-    Zi = np.empty((3, 3))
+    ``P^-1 = [[A^-1 + W Z^-1 W^T, -W Z^-1], [-Z^-1 W^T, Z^-1]]``; ``work`` is (6, 3, 3) scratch."""
+    Ai, Zi, B, W, Z, V = work[0], work[1], work[2], work[3], work[4], work[5]
     _sym3(_inv3_lower(P[0, 0], P[1, 0], P[1, 1], P[2, 0], P[2, 1], P[2, 2]), Ai)
-    B = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             B[i, j] = P[3 + j, i]
-    W = Ai @ B
-    Z = np.empty((3, 3))
+    _mul3(Ai, B, W)
     for i in range(3):
-        for j in range(3):
-            lo, hi = min(i, j), max(i, j)
-            Z[i, j] = P[3 + hi, 3 + lo] - (B[0, i] * W[0, j] + B[1, i] * W[1, j] + B[2, i] * W[2, j])
+        for j in range(i + 1):
+            Z[i, j] = P[3 + i, 3 + j] - (B[0, i] * W[0, j] + B[1, i] * W[1, j] + B[2, i] * W[2, j])
     _sym3(_inv3_lower(Z[0, 0], Z[1, 0], Z[1, 1], Z[2, 0], Z[2, 1], Z[2, 2]), Zi)
-    V = W @ Zi
+    _mul3(W, Zi, V)
     for i in range(3):
         for j in range(i + 1):
             out[i, j] = out[j, i] = Ai[i, j] + V[i, 0] * W[j, 0] + V[i, 1] * W[j, 1] + V[i, 2] * W[j, 2]
@@ -120,8 +123,9 @@ def _inv6(P, out):
 @njit(**_JIT)
 def _spd6_inverse(P):
     out = np.empty_like(P)
+    work = np.empty((6, 3, 3))
     for b in range(P.shape[0]):
-        _inv6(P[b], out[b])
+        _inv6(P[b], out[b], work)
     return out
 
 
@@ -144,9 +148,10 @@ def node_terms(prior, Gt, D, m, xe):
     """
     J = prior.shape[0]
     Pi = np.empty((6, 6))
+    work = np.empty((6, 3, 3))
     for j in range(J):
         X = prior[j]
-        _inv6(X[6:, 6:12], Pi)
+        _inv6(X[6:, 6:12], Pi, work)
         ok = True
         for a in range(6):
             for b in range(6):

@@ -413,29 +413,38 @@ def step(state: FilterState | None, event, model: FilterModel):
 def _measure(state: FilterState, ev: Measurement, frame: Frame, model: FilterModel):
     nm = model.params.noise
     s = ev.sensor
-    PX, late, t = _predict(state, ev.t, model)
-    # The visibility found at the last tick inflates the noise of the hidden Tracked joints. A lost
-    # joint (an outage, a long NotTracked run) has no estimate the visibility model could judge its
-    # measurement by: weigh the re-acquiring measurement as occluded, and look again at the next tick.
-    R, occ, lost, any_lost = _k.measurement_noise(
-        PX, frame.R, frame.R_hidden, state.occluded[s], bool(nm.occlusion and state.hidden[s]), frame.tracked,
-        frame.usable, model.lost_var3, nm.occluded_scale ** 2)
-    vis_t, reacq, reacq_t = state.vis_t, state.reacq, state.reacq_t
+    dt = ev.t - state.t
+    late, t = (False, ev.t) if dt > 0 else (bool(dt < 0), state.t)
+    reacq, reacq_t, seen = state.reacq, state.reacq_t, state.seen
+    if model.unconfirmed_var > 0:
+        reacq, reacq_t, seen = _rq.sensor_returns(frame.usable, reacq, reacq_t, seen, s, t,
+                                                  model.params.motion.sensor_absent_s)
+    # One kernel call: the prediction; the noise (the visibility found at the last tick inflates that of
+    # the hidden Tracked joints; a lost joint - an outage, a long NotTracked run - has no estimate the
+    # visibility model could judge its measurement by: its re-acquiring measurement is weighed as
+    # occluded, and the visibility looked at again at the next tick); the gated update, unless the
+    # re-acquisition bookkeeping must come first (stop: 2 always, 1 if a joint is lost).
+    stop = 2 if reacq is not None else (1 if model.unconfirmed_var > 0 else 0)
+    c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
+    PX, R, occ, lost, any_lost, updated, accepted, d2 = _k.measure(
+        state.PX, dt, c3, c2, model.predictor.q, frame.z_pad, frame.R, frame.R_hidden, state.occluded[s],
+        bool(nm.occlusion and state.hidden[s]), frame.tracked, frame.usable, frame.gate, model.lost_var3,
+        nm.occluded_scale ** 2, stop)
+    vis_t = state.vis_t
     if any_lost:
         vis_t = -np.inf
         if model.unconfirmed_var > 0:
             reacq, reacq_t = _rq.mark(lost, s, t, reacq, reacq_t)
-    gate, seen = frame.gate, state.seen
-    if model.unconfirmed_var > 0:
-        reacq, reacq_t, seen = _rq.sensor_returns(frame.usable, reacq, reacq_t, seen, s, t,
-                                                  model.params.motion.sensor_absent_s)
-    if reacq is not None:
-        R, PX, gate, reacq, reacq_t = _rq.unconfirmed_measurement(PX, frame, R, reacq, reacq_t, s, t, model)
-    PX, accepted, d2 = update_moments(PX, frame.z_pad, R, gate)
-    if reacq is not None:
-        PX = _rq.keep_uncertain(PX, reacq >= 0, model.unconfirmed_var)
+    if not updated:
+        gate = frame.gate
+        if reacq is not None:
+            R, PX, gate, reacq, reacq_t = _rq.unconfirmed_measurement(PX, frame, R, reacq, reacq_t, s, t, model)
+        PX, accepted, d2 = update_moments(PX, frame.z_pad, R, gate)
+        d2 = d2 * frame.usable
+        if reacq is not None:
+            PX = _rq.keep_uncertain(PX, reacq >= 0, model.unconfirmed_var)
     return (FilterState(t, PX, state.occluded, vis_t, state.hidden, state.con_t, reacq, reacq_t, seen),
-            MeasurementInfo(s, frame.usable, accepted, occ, d2 * frame.usable, late, False))
+            MeasurementInfo(s, frame.usable, accepted, occ, d2, late, False))
 
 
 def constrain_moments(PX6: np.ndarray, model: FilterModel) -> np.ndarray:
