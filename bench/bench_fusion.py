@@ -1,21 +1,23 @@
-"""Fusion speed and memory: the batched UKF + RTS smoother against the same model through filterpy.
+"""Fusion speed: the compiled kernels against the frozen numpy filter and filterpy, in one run.
 
     OPENBLAS_NUM_THREADS=1 python bench/bench_fusion.py [--quick]
 
-Two 30 Hz Kinect streams of 25 joints (the synthetic skeleton of tests/test_ukf.py) fused onto a 30 Hz
-output grid, filter + smoother. Prints the median microseconds per fused (output) frame of
+Synthetic 30 Hz Kinect streams (the skeleton of tests/test_ukf.py, 1 cm camera-space noise) of 2, 3 and
+4 sensors (the two of the tests, and sensors behind the subject) fused onto a 30 Hz output grid, filter
++ RTS smoother, 25 joints (one body) and 50 joints (two bodies 1 m apart in one filter). Prints the
+median CPU microseconds per fused (output) frame of
 
-* the fast path with the full model (bone constraints at every tick, visibility),
-* the same with the bone constraints every 0.1 s (``[constraints] period_s``, for comparison),
-* the fast path with the model filterpy can run (no constraints, no visibility), filter + smoother
-  and filter alone,
-* filterpy 2.0.0 running that model joint by joint (tests/test_ukf.py `filterpy_reference`),
+* the kernels (``fusekin.fusion``, this tree),
+* the numpy filter as it was before them (bench/numpy_baseline, a frozen copy), same events,
+* filterpy 2.0.0 running the comparable model joint by joint (tests/test_ukf.py `filterpy_reference`;
+  a shorter session: its cost per frame does not depend on the length),
 
-measured in the same run, the ratio filterpy / fast path, and whether OPENBLAS_NUM_THREADS=1 was set
-(run it with and without to compare; the filter's products are small, so one thread is the setting
-of the target). Then a memory check: tracemalloc peak of a 1-minute and a 10-minute session (inputs
-allocated before tracing) and their ratio, against the size of the output. Timings are only comparable
-within one run on one machine.
+for the comparable model (what filterpy can run: no bone constraints, no visibility) and, at 25 joints,
+the full model (constraints at every output, visibility every 0.1 s). 25 joints go through
+``fuse_streams`` (the offline fuser); 50 joints through the same ``step`` loop and smoother record
+driven here (``fuse_streams`` takes Kinect skeletons of 25 joints), for both implementations alike.
+Timings are only comparable within one run on one machine; run with OPENBLAS_NUM_THREADS=1 (one
+core, the target; the line printed first says whether it was set).
 """
 from __future__ import annotations
 
@@ -24,26 +26,122 @@ import os
 import statistics
 import sys
 import time
-import tracemalloc
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+from numpy_baseline import engine as np_engine  # noqa: E402
+from numpy_baseline import smoother as np_smoother  # noqa: E402
+from numpy_baseline import ukf as np_ukf  # noqa: E402
+from test_ukf import POSES, bone_lengths, filterpy_reference, look_pose, make_streams  # noqa: E402
 
-from fusekin.fusion import ukf  # noqa: E402
-from fusekin.fusion.engine import fuse_streams  # noqa: E402
-from test_ukf import bone_lengths, filterpy_reference, make_streams  # noqa: E402
+from fusekin.fusion import engine as k_engine  # noqa: E402
+from fusekin.fusion import smoother as k_smoother  # noqa: E402
+from fusekin.fusion import ukf as k_ukf  # noqa: E402
+
+ALL_POSES = POSES + (look_pose([-2.5, 1.2, 1.0]), look_pose([-2.5, -1.2, 1.0]))
+OFFSETS = (0.0, 0.0137, 0.007, 0.021)
 
 
-def per_frame_us(fn, n_frames, repeats):
+def cpu_us_per_frame(fn, n_frames, repeats):
     runs = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        runs.append((time.perf_counter() - t0) / n_frames * 1e6)
+        runs.append((time.process_time() - t0) / n_frames * 1e6)
     return statistics.median(runs)
+
+
+def streams_for(S, J, duration, seed=1):
+    """S sensors; J = 25 (one body) or 50 (a second body 1 m to the side, in the same frames)."""
+    out = make_streams(duration=duration, sd=0.01, seed=seed, offsets=OFFSETS[:S], poses=ALL_POSES[:S])
+    if J == 25:
+        return out
+    other = make_streams(duration=duration, sd=0.01, seed=seed + 100, offsets=OFFSETS[:S], poses=ALL_POSES[:S])
+    shift = np.array([0.0, 1.0, 0.0])
+    return [(n, t, np.concatenate([z, z2 + shift @ pose.R], axis=1), np.concatenate([st, st2], axis=1), pose)
+            for (n, t, z, st, pose), (_, _, z2, st2, _) in zip(out, other)]
+
+
+def widened(ukf_mod, model, J):
+    """The comparable model for J = 25 m joints (the per-joint constants repeated)."""
+    m = J // 25
+    q = np.tile(model.q, m)
+    return replace(model, q=q, predictor=ukf_mod.make_predictor(q, model.track_lag),
+                   exclude=np.tile(model.exclude, (m, 1)), nobody=np.zeros(J, bool))
+
+
+def step_fuse(ukf_mod, streams, t_out, params, record):
+    """Filter + smoother through ``ukf_mod.step`` for any number of joints (the comparable model):
+    ``record(K, J, first)`` returns (add(prior), finish(state, pos, cov))."""
+    J = streams[0][2].shape[1]
+    model = widened(ukf_mod, ukf_mod.make_model([s[4] for s in streams], None, params, track_lag=True), J)
+    kind, src, idx = k_engine.merge_events([s[1] for s in streams], t_out)
+    K = len(t_out)
+    pos, cov = np.zeros((K, J, 3)), np.zeros((K, J, 3, 3))
+    state, add = None, None
+    for kd, s, i in zip(kind.tolist(), src.tolist(), idx.tolist()):
+        if kd == 0:
+            st = streams[s]
+            state, _ = ukf_mod.step(state, ukf_mod.Measurement(st[1][i], s, st[2][i], st[3][i]), model)
+            continue
+        state, info = ukf_mod.step(state, ukf_mod.Tick(t_out[i]), model)
+        if state is None:
+            continue
+        if add is None:
+            add, finish = record(K, J, i)
+        else:
+            add(info.prior)
+    finish(state, pos, cov)
+    return pos
+
+
+def kernel_record(K, J, first):
+    chunk = k_smoother.Chunk(first, K - 1 - first, J)
+
+    def finish(state, pos, cov):
+        xs, Ps = k_smoother.start_backward(state.lag, K - 1, pos, cov)
+        chunk.backward(xs, Ps, pos, cov)
+    return chunk.add, finish
+
+
+def numpy_record(K, J, first):
+    iv = np_smoother.Intervals(K, J, first, 64)
+
+    def finish(state, pos, cov):
+        lag = state.lag
+        iv.backward(lag.m, lag.Pk, pos, cov)
+    return iv.add, finish
+
+
+def filterpy_us(S, J, params, duration):
+    streams = streams_for(S, 25, duration)
+    t = np.arange(0.0, duration, 1 / 30)
+    us = cpu_us_per_frame(lambda: filterpy_reference(streams, t, params, smooth=True), len(t), 1)
+    return us * (J // 25)            # joint by joint: two bodies cost twice one
+
+
+def row(S, J, name, params, lengths, dur, dur_fp, reps):
+    streams = streams_for(S, J, dur)
+    t = np.arange(0.0, dur, 1 / 30)
+    if J == 25:
+        kern = lambda: k_engine.fuse_streams(streams, t, lengths, params, smooth=True)        # noqa: E731
+        base = lambda: np_engine.fuse_streams(streams, t, lengths, params, smooth=True)       # noqa: E731
+    else:
+        kern = lambda: step_fuse(k_ukf, streams, t, params, kernel_record)                    # noqa: E731
+        base = lambda: step_fuse(np_ukf, streams, t, params, numpy_record)                    # noqa: E731
+    a, b = kern(), base()
+    diff = float(np.abs((a.joints - b.joints) if J == 25 else (a - b)).max())
+    k_us = cpu_us_per_frame(kern, len(t), reps)
+    b_us = cpu_us_per_frame(base, len(t), reps)
+    fp = filterpy_us(S, J, params, dur_fp) if lengths is None else float("nan")
+    print(f"  {S}  {J:2d}  {name:10s} {k_us:9.1f} {b_us:9.1f} {b_us / k_us:7.1f}x {fp:10.0f} "
+          f"{fp / k_us:8.0f}x   {diff:.1e}")
+    return k_us, b_us
 
 
 def main(argv=None):
@@ -52,53 +150,26 @@ def main(argv=None):
     args = ap.parse_args(argv)
     blas = os.environ.get("OPENBLAS_NUM_THREADS")
     print(f"OPENBLAS_NUM_THREADS={blas!r} ({'set to 1: one core' if blas == '1' else 'NOT set to 1'})")
-
-    full = ukf.load_params()
-    comparable = ukf.FusionParams(replace(full.motion, constraints=False), replace(full.noise, occlusion=False))
-    lengths = bone_lengths()
-
-    dur_fast, dur_fp = (4.0, 0.5) if args.quick else (20.0, 2.0)
-    streams = make_streams(duration=dur_fast, sd=0.01, seed=1)
-    t_out = np.arange(0.0, dur_fast, 1 / 30)
-    fast_full = per_frame_us(lambda: fuse_streams(streams, t_out, lengths, full, smooth=True), len(t_out), 5)
-    every01 = ukf.FusionParams(replace(full.motion, constraint_period=0.1), full.noise)
-    fast_full01 = per_frame_us(lambda: fuse_streams(streams, t_out, lengths, every01, smooth=True), len(t_out), 5)
-    fast_cmp = per_frame_us(lambda: fuse_streams(streams, t_out, None, comparable, smooth=True), len(t_out), 5)
-    fast_cmp_filter = per_frame_us(lambda: fuse_streams(streams, t_out, None, comparable, smooth=False),
-                                   len(t_out), 5)
-    short = make_streams(duration=dur_fp, sd=0.01, seed=1)
-    t_short = np.arange(0.0, dur_fp, 1 / 30)
-    fp = per_frame_us(lambda: filterpy_reference(short, t_short, comparable, smooth=True), len(t_short), 3)
-
-    print("fusion of 2 x 30 Hz streams, 25 joints, output 30 Hz; median us per fused frame")
-    print(f"  fast path, full model (constraints + visibility), filter+smoother : {fast_full:9.1f}")
-    print(f"  fast path, full model, constraints every 0.1 s,    filter+smoother : {fast_full01:9.1f}")
-    print(f"  fast path, filterpy-comparable model,             filter+smoother : {fast_cmp:9.1f}")
-    print(f"  fast path, filterpy-comparable model,             filter only     : {fast_cmp_filter:9.1f}")
-    print(f"  filterpy 2.0.0, same comparable model,            filter+smoother : {fp:9.1f}")
-    print(f"  ratio filterpy / fast path (comparable model, filter+smoother)    : {fp / fast_cmp:9.1f}x")
-    print(f"  target <= 100 us per fused frame: full model {'met' if fast_full <= 100 else 'NOT met'}, "
-          f"comparable model {'met' if fast_cmp <= 100 else 'NOT met'}; >= 50x: "
-          f"{'met' if fp / fast_cmp >= 50 else 'NOT met'}")
-
-    minutes = (0.25, 2.5) if args.quick else (1.0, 10.0)
-    peaks = []
-    for m in minutes:
-        st = make_streams(duration=60 * m, sd=0.01, seed=2)
-        to = np.arange(0.0, 60 * m, 1 / 30)
-        tracemalloc.start()
-        fs = fuse_streams(st, to, lengths, full, smooth=True)
-        peak = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
-        out_bytes = fs.joints.nbytes + fs.cov.nbytes + fs.sd.nbytes + fs.flags.nbytes
-        peaks.append((peak, len(to)))
-        print(f"memory, {m:g} min session ({len(to)} outputs, {sum(len(s[1]) for s in st)} frames): "
-              f"peak {peak / 2**20:.1f} MiB = {peak / len(to) / 1e3:.1f} kB per output frame "
-              f"({peak / out_bytes:.2f} x the output arrays)")
-    ratio = peaks[1][0] / peaks[0][0]
-    print(f"memory ratio {minutes[1]:g} min / {minutes[0]:g} min: {ratio:.2f} "
-          f"(outputs x{peaks[1][1] / peaks[0][1]:.0f}); "
-          f"1 h at 30 Hz extrapolates to {peaks[1][0] / peaks[1][1] * 108000 / 2**30:.2f} GiB")
+    full = k_ukf.load_params()
+    comparable = k_ukf.FusionParams(replace(full.motion, constraints=False), replace(full.noise, occlusion=False))
+    dur, dur_fp, reps = (3.0, 0.5, 1) if args.quick else (20.0, 2.0, 3)
+    t0 = time.perf_counter()
+    k_engine.fuse_streams(streams_for(2, 25, 1.0), np.arange(0, 1.0, 1 / 30), bone_lengths(), full)
+    print(f"first call in this process (kernels loaded from the cache or compiled): "
+          f"{time.perf_counter() - t0:.2f} s")
+    print("CPU us per fused frame, filter + RTS smoother; kernels vs the frozen numpy filter vs filterpy")
+    print("  S   J  model        kernels     numpy   ratio   filterpy    ratio   max |kernels - numpy| m")
+    res = {}
+    for J in (25, 50):
+        for S in (2, 3, 4):
+            res[S, J, "comparable"] = row(S, J, "comparable", comparable, None, dur, dur_fp, reps)
+    for S in (2, 3, 4):
+        res[S, 25, "full"] = row(S, 25, "full", full, bone_lengths(), dur, dur_fp, reps)
+    kc, bc = res[2, 25, "comparable"]
+    kf, _ = res[2, 25, "full"]
+    print(f"bars (2 sensors, 25 joints): comparable <= 30 us: {'met' if kc <= 30 else 'NOT met'} ({kc:.1f}); "
+          f">= 5x numpy: {'met' if bc / kc >= 5 else 'NOT met'} ({bc / kc:.1f}x); full <= 80 us: "
+          f"{'met' if kf <= 80 else 'NOT met'} ({kf:.1f})")
 
 
 if __name__ == "__main__":

@@ -103,9 +103,14 @@ def _update_joint(PX, j, z_pad, R, gate, out, T, U, S, adj):
         for a in range(3):
             for k in range(n + 1):
                 U[a, k] *= f
+        # P - Pxz S^-1 Pxz^T is symmetric: its lower triangle, mirrored, and the mean column.
         for i in range(n):
-            for k in range(n + 1):
-                out[j, i, k] = PX[j, i, k] - (T[0, i] * U[0, k] + T[1, i] * U[1, k] + T[2, i] * U[2, k])
+            t0, t1, t2 = T[0, i], T[1, i], T[2, i]
+            for k in range(i + 1):
+                v = PX[j, i, k] - (t0 * U[0, k] + t1 * U[1, k] + t2 * U[2, k])
+                out[j, i, k] = v
+                out[j, k, i] = v
+            out[j, i, n] = PX[j, i, n] - (t0 * U[0, n] + t1 * U[1, n] + t2 * U[2, n])
     return dj
 
 
@@ -125,14 +130,27 @@ def update(PX, z_pad, R, gate):
 
 
 @njit(**_JIT)
+def measurement_noise(PX, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2):
+    """:func:`_noise_joint` of every joint: the noise ``R`` (J, 3, 3) used, new."""
+    Rout = np.empty_like(R)
+    flags = np.zeros((2, PX.shape[0]), np.bool_)
+    for j in range(PX.shape[0]):
+        _noise_joint(PX, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2, Rout, flags[0],
+                     flags[1])
+    return Rout
+
+
+@njit(**_JIT)
 def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, usable, gate, lost_var3, scale2,
             stop):
     """One measurement step in one call: :func:`predict` (``dt > 0``), the noise of each joint
     (:func:`_noise_joint`) and :func:`update` - unless ``stop`` is 2, or 1 and a joint is lost (the
-    caller's re-acquisition bookkeeping must come before the update).
+    caller's re-acquisition bookkeeping must come before the update; :func:`measurement_noise` then
+    gives the noise).
 
-    Returns ``PX`` (posterior, or the prior when stopped), ``R`` used, ``occluded``, ``lost``, whether
-    any joint is lost, ``updated`` (False: stopped), ``accepted`` and ``d2`` (0 where not usable).
+    Returns ``PX`` (posterior, or the prior when stopped), ``flags`` bool (3, J) (``accepted``,
+    ``occluded``, ``lost``), ``d2`` (J,) (0 where not usable) and ``status`` (bit 0: a joint is lost;
+    bit 1: updated). Few returned arrays: each costs a Python object.
     """
     J, n = PX.shape[0], PX.shape[1]
     prior = PX.copy()
@@ -140,25 +158,23 @@ def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, 
         for j in range(J):
             _predict_joint(PX, prior, j, dt, c3, c2, q[j])
     Rout = np.empty_like(R)
-    occ = np.zeros(J, np.bool_)
-    lost = np.zeros(J, np.bool_)
-    any_lost = False
-    for j in range(J):
-        if _noise_joint(prior, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2, Rout, occ,
-                        lost):
-            any_lost = True
-    accepted = np.zeros(J, np.bool_)
+    flags = np.zeros((3, J), np.bool_)
     d2 = np.zeros(J)
-    if stop == 2 or (stop == 1 and any_lost):
-        return prior, Rout, occ, lost, any_lost, False, accepted, d2
+    status = 0
+    for j in range(J):
+        if _noise_joint(prior, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_var3, scale2, Rout,
+                        flags[1], flags[2]):
+            status = 1
+    if stop == 2 or (stop == 1 and status == 1):
+        return prior, flags, d2, status
     out = prior.copy()
     T, U, S, adj = np.empty((3, n + 1)), np.empty((3, n + 1)), np.empty(9), np.empty(9)
     for j in range(J):
         dj = _update_joint(prior, j, z_pad, Rout, gate, out, T, U, S, adj)
-        accepted[j] = dj <= gate[j]
+        flags[0, j] = dj <= gate[j]
         if usable[j]:
             d2[j] = dj
-    return out, Rout, occ, lost, any_lost, True, accepted, d2
+    return out, flags, d2, status | 2
 
 
 @njit(**_JIT)
@@ -228,6 +244,12 @@ def bones(PX6, pairs, lengths, var, floor, gram, wm, wc, c):
     Returns new (J, 6, 7) moments and the residual per bone (m).
     """
     out = PX6.copy()
+    return out, _apply_bones(out, pairs, lengths, var, floor, gram, wm, wc, c)
+
+
+@njit(**_JIT)
+def _apply_bones(out, pairs, lengths, var, floor, gram, wm, wc, c):
+    """:func:`bones` in place on ``out`` (J, 6, 7); returns the residuals."""
     B = pairs.shape[0]
     res = np.empty(B)
     L = np.empty((2, 6, 6))
@@ -273,7 +295,25 @@ def bones(PX6, pairs, lengths, var, floor, gram, wm, wc, c):
                 for col in range(6):
                     out[jn, r, col] += a[side, r] * (a[side, col] * (-c * k_))
                 out[jn, r, 6] += a[side, r] * (resid * k_)
-    return out, res
+    return res
+
+
+@njit(**_JIT)
+def tick(PX, dt, c3, c2, q, bones_on, pairs, lengths, var, floor, gram, wm, wc, c, idx):
+    """A tick's moments in one call: :func:`predict` (``dt > 0``) gives the prior; then, if
+    ``bones_on``, :func:`bones` on its current state (J, 6, 7); then :func:`gather` with ``idx``
+    (:func:`fusekin.fusion.moments.node_moments`' table for the (J, 6, 7) or the prior's layout).
+    Returns the prior and the node's moments (new arrays)."""
+    prior = PX.copy()
+    if dt > 0:
+        for j in range(PX.shape[0]):
+            _predict_joint(PX, prior, j, dt, c3, c2, q[j])
+    if not bones_on:
+        return prior, gather(prior, idx)
+    o = PX.shape[1] - 6
+    cur = np.ascontiguousarray(prior[:, o:, o:])
+    _apply_bones(cur, pairs, lengths, var, floor, gram, wm, wc, c)
+    return prior, gather(cur, idx)
 
 
 @njit(**_JIT)

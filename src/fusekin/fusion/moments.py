@@ -61,6 +61,12 @@ def _node_index(r: int, lag: bool) -> np.ndarray:
 _NODE_INDEX = {(r, lag): _node_index(r, lag) for r in (6, 12) for lag in (False, True)}
 
 
+def node_index(r: int, lag: bool) -> np.ndarray:
+    """The gather table of :func:`node_moments` for (J, r, r + 1) moments (what
+    :func:`fusekin.fusion.kernels.tick` takes)."""
+    return _NODE_INDEX[(r, lag)]
+
+
 def node_moments(PX: np.ndarray, lag: bool) -> np.ndarray:
     """The moments a tick leaves: the current state of ``PX`` (J, r, r + 1) (its last 6 rows), with P
     symmetrised from its lower triangle, as ``[P | x]`` (J, 6, 7) or with the lag restarted (J, 12, 13).

@@ -40,7 +40,7 @@ from fusekin.fusion import constraints as _con
 from fusekin.fusion import kernels as _k
 from fusekin.fusion import reacquire as _rq
 from fusekin.fusion import smoother as _sm
-from fusekin.fusion.moments import Predictor, make_predictor, moments, node_moments, predict_moments, update_moments
+from fusekin.fusion.moments import Predictor, make_predictor, moments, node_index, update_moments
 from fusekin.fusion.motion import MotionModel, load_motion_model
 from fusekin.fusion.noise import NoiseModel, lab_measurements, load_noise_model
 from fusekin.fusion.sigma_points import SigmaWeights, merwe_weights
@@ -363,13 +363,6 @@ def initial_state(ev: Measurement, model: FilterModel, frame: Frame | None = Non
     return FilterState(float(ev.t), moments(x, P, model.track_lag), occ, -np.inf, hidden, seen=seen)
 
 
-def _predict(state: FilterState, t: float, model: FilterModel):
-    dt = t - state.t
-    if dt > 0:
-        return predict_moments(state.PX, dt, model.predictor), False, t
-    return state.PX, bool(dt < 0), state.t
-
-
 def step(state: FilterState | None, event, model: FilterModel):
     """Advance the filter by one event: the function both the offline and an online fuser call.
 
@@ -426,16 +419,18 @@ def _measure(state: FilterState, ev: Measurement, frame: Frame, model: FilterMod
     # re-acquisition bookkeeping must come first (stop: 2 always, 1 if a joint is lost).
     stop = 2 if reacq is not None else (1 if model.unconfirmed_var > 0 else 0)
     c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
-    PX, R, occ, lost, any_lost, updated, accepted, d2 = _k.measure(
-        state.PX, dt, c3, c2, model.predictor.q, frame.z_pad, frame.R, frame.R_hidden, state.occluded[s],
-        bool(nm.occlusion and state.hidden[s]), frame.tracked, frame.usable, frame.gate, model.lost_var3,
-        nm.occluded_scale ** 2, stop)
+    args = (frame.R, frame.R_hidden, state.occluded[s], bool(nm.occlusion and state.hidden[s]), frame.tracked,
+            frame.usable)
+    PX, flags, d2, status = _k.measure(state.PX, dt, c3, c2, model.predictor.q, frame.z_pad, *args,
+                                       frame.gate, model.lost_var3, nm.occluded_scale ** 2, stop)
+    accepted, occ, lost = flags
     vis_t = state.vis_t
-    if any_lost:
+    if status & 1:
         vis_t = -np.inf
         if model.unconfirmed_var > 0:
             reacq, reacq_t = _rq.mark(lost, s, t, reacq, reacq_t)
-    if not updated:
+    if not status & 2:
+        R = _k.measurement_noise(PX, *args, model.lost_var3, nm.occluded_scale ** 2)
         gate = frame.gate
         if reacq is not None:
             R, PX, gate, reacq, reacq_t = _rq.unconfirmed_measurement(PX, frame, R, reacq, reacq_t, s, t, model)
@@ -477,14 +472,20 @@ def apply_constraints(x: np.ndarray, P: np.ndarray, model: FilterModel):
 def _tick(state: FilterState | None, ev: Tick, model: FilterModel):
     if state is None:
         return None, None
-    PX, late, t = _predict(state, ev.t, model)
-    info = TickInfo(PX, late)
+    dt = ev.t - state.t
+    late, t = (False, ev.t) if dt > 0 else (bool(dt < 0), state.t)
     con_t = state.con_t
-    if len(model.bones) and t - con_t >= model.params.motion.constraint_period:
-        o = PX.shape[1] - 6
-        PX = constrain_moments(PX[:, o:, o:], model)
+    mm = model.params.motion
+    bones_on = bool(len(model.bones)) and t - con_t >= mm.constraint_period
+    if bones_on:
         con_t = t
-    PX = node_moments(PX, model.track_lag)
+    c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
+    bt = model.bone_terms
+    # One kernel call: the prediction, the bone constraints (every [constraints] period_s), the restart.
+    prior, PX = _k.tick(state.PX, dt, c3, c2, model.predictor.q, bones_on, model.bone_pairs, model.bone_len,
+                        mm.bone_length_sd ** 2, mm.variance_floor, bt.gram, bt.wm, bt.wc, bt.c,
+                        node_index(6 if bones_on else state.PX.shape[1], model.track_lag))
+    info = TickInfo(prior, late)
     nm = model.params.noise
     occ, vis_t, hidden = state.occluded, state.vis_t, state.hidden
     if nm.occlusion and len(nm.capsule_radii) and t - vis_t >= nm.occlusion_period:
