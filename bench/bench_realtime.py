@@ -1,14 +1,18 @@
-"""Real-time mode: per-frame latency of the online fuser on a replayed MCAP stream, against the offline
-filter on the same frames measured in the same run.
+"""Real-time mode: per-frame latency (decode + fuse) of the online fuser replaying an MCAP stream, the
+kernels against the frozen numpy filter in the same run.
 
     OPENBLAS_NUM_THREADS=1 python bench/bench_realtime.py [--seconds 60]
 
 Two 30 Hz Kinect streams of 25 joints (the synthetic skeleton of tests/test_ukf.py) written as an MCAP
-skeleton stream (fusekin.io.mcap), replayed as fast as possible through fusekin.realtime (the full
-model: bone constraints at every output, visibility every 0.1 s; output 30 Hz). Prints the per-frame
-latency (median, 99th percentile, max), the real-time factor (stream seconds per second of filter work),
-the time to decode the file alone, and the offline filter (``fuse_streams(smooth=False)``) per frame on
-the same frames, with the ratio of the two. Timings are only comparable within one run on one machine.
+skeleton stream (fusekin.io.mcap), replayed as fast as possible: per frame, the time to decode the next
+message (``iter_skeleton_messages``) plus ``OnlineFuser.push`` (the full model: bone constraints at
+every output, visibility every 0.1 s; outputs at 30 Hz, whose ticks run inside the push that passes
+them). Prints the median, 99th percentile and maximum per frame, as wall time (perf_counter: includes
+being preempted on a shared machine) and as this process's CPU time (process_time), the real-time
+factor (stream seconds per second of decode + fuse), and the same with the frozen numpy filter
+(bench/numpy_baseline; the online fuser's ``step`` and model swapped for its own). Also checks that
+the online outputs equal ``fuse_streams(smooth=False)`` on the same frames. One process, one thread:
+one core. Timings are only comparable within one run on one machine.
 """
 from __future__ import annotations
 
@@ -19,14 +23,51 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+from numpy_baseline import ukf as np_ukf  # noqa: E402
 from test_ukf import bone_lengths, make_streams  # noqa: E402
 
+from fusekin import realtime  # noqa: E402
 from fusekin.fusion.engine import fuse_streams  # noqa: E402
 from fusekin.io.mcap import SensorStream, iter_skeleton_messages, open_skeleton_mcap, write_skeleton_mcap  # noqa: E402
-from fusekin.realtime import replay_mcap  # noqa: E402
+
+
+def replay_timed(path, header, use_numpy: bool):
+    """Decode + push per frame; returns wall and CPU seconds per frame (N,), the outputs, the stream span."""
+    saved = {k: getattr(realtime, k) for k in ("make_model", "step", "Measurement", "Tick")}
+    if use_numpy:
+        for k in saved:
+            setattr(realtime, k, getattr(np_ukf, k))
+    try:
+        fuser = realtime.OnlineFuser(header.sensors, header.poses, header.bone_lengths)
+        it = iter_skeleton_messages(path, header)
+        wall, cpu, frames, ts = [], [], [], []
+        while True:
+            w0, c0 = time.perf_counter(), time.process_time()
+            m = next(it, None)
+            if m is None:
+                break
+            frames += fuser.push(m.t, m.sensor, m.joints, m.state)
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.process_time() - c0)
+            ts.append(m.t)
+        frames += fuser.flush(ts[-1])
+    finally:
+        for k, v in saved.items():
+            setattr(realtime, k, v)
+    return np.array(wall), np.array(cpu), frames, ts[-1] - ts[0]
+
+
+def summary(name, wall, cpu, span):
+    us = lambda a, q: np.percentile(a, q) * 1e6  # noqa: E731
+    print(f"  {name:8s} wall: median {us(wall, 50):6.0f}  p99 {us(wall, 99):6.0f}  max {wall.max() * 1e6:7.0f} | "
+          f"CPU: median {us(cpu, 50):6.0f}  p99 {us(cpu, 99):6.0f} | real-time factor {span / wall.sum():5.0f}x wall, "
+          f"{span / cpu.sum():5.0f}x CPU")
+    return us(cpu, 99), span / cpu.sum()
 
 
 def main(argv=None):
@@ -40,31 +81,25 @@ def main(argv=None):
         path = Path(d) / "stream.mcap"
         write_skeleton_mcap(path, [SensorStream(n, t, t, z, s) for n, t, z, s, _ in streams],
                             {n: pose for n, _, _, _, pose in streams}, bone_lengths(), source="bench")
-        size = path.stat().st_size
         header = open_skeleton_mcap(path)
-        t0 = time.perf_counter()
+        replay_timed(path, header, False)                 # kernels loaded (from the cache or compiled)
+        wall, cpu, frames, span = replay_timed(path, header, False)
+        wall_np, cpu_np, _, _ = replay_timed(path, header, True)
+        t0 = time.process_time()
         msgs = list(iter_skeleton_messages(path, header))
-        decode = time.perf_counter() - t0
-        res = replay_mcap(path)
-        s = res.latency_summary()
-        back = [(k, np.array([m.t for m in msgs if m.sensor == k]), np.array([m.joints for m in msgs if m.sensor == k]),
-                 np.array([m.state for m in msgs if m.sensor == k]), header.poses[k]) for k in header.sensors]
-        runs = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            off = fuse_streams(back, res.skeleton.t, header.bone_lengths, smooth=False)
-            runs.append(time.perf_counter() - t0)
-        offline = float(np.median(runs))
-    same = bool(np.array_equal(off.joints, res.skeleton.joints))
-    n = s["frames"]
-    print(f"stream: {args.seconds:g} s, {n} frames, {s['outputs']} outputs, {size / 1e6:.1f} MB MCAP "
-          f"({size / n:.0f} bytes per frame)")
-    print(f"online fuser per frame: median {s['median_us']:.0f} us, p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us "
-          f"(a frame arrives every {1e6 / 30:.0f} us per sensor)")
-    print(f"real-time factor (stream time / filter time): {s['realtime_factor']:.0f}x")
-    print(f"MCAP decoding alone: {decode / n * 1e6:.0f} us per frame")
-    print(f"offline filter on the same frames: {offline / n * 1e6:.0f} us per frame; "
-          f"online / offline = {res.latency_s.sum() / offline:.2f}; outputs identical: {same}")
+        decode = (time.process_time() - t0) / len(msgs)
+    back = [(k, np.array([m.t for m in msgs if m.sensor == k]), np.array([m.joints for m in msgs if m.sensor == k]),
+             np.array([m.state for m in msgs if m.sensor == k]), header.poses[k]) for k in header.sensors]
+    off = fuse_streams(back, np.array([f.t for f in frames]), header.bone_lengths, smooth=False)
+    same = bool(np.array_equal(off.joints, np.array([f.joints for f in frames])))
+    print(f"stream: {args.seconds:g} s, {len(wall)} frames, {len(frames)} outputs; per frame: decode + push "
+          f"(MCAP decoding alone {decode * 1e6:.0f} us CPU)")
+    p99, rtf = summary("kernels", wall, cpu, span)
+    p99_np, rtf_np = summary("numpy", wall_np, cpu_np, span)
+    print(f"  ratio numpy / kernels: p99 CPU {p99_np / p99:.1f}x, real-time factor {rtf / rtf_np:.1f}x; "
+          f"online outputs identical to fuse_streams(smooth=False): {same}")
+    print(f"bars: p99 <= 200 us: {'met' if p99 <= 200 else 'NOT met'} ({p99:.0f} us CPU); >= 500x real time: "
+          f"{'met' if rtf >= 500 else 'NOT met'} ({rtf:.0f}x CPU)")
 
 
 if __name__ == "__main__":

@@ -82,8 +82,10 @@ ADJ3 = np.array([
 
 @njit(**_JIT)
 def _update_joint(PX, j, z_pad, R, gate, out, T, U, S, adj):
-    """Row ``j`` of :func:`update` into ``out[j]`` (which holds a copy of ``PX[j]``); T, U (3, n + 1),
-    S, adj (9,) scratch. Returns ``d2``; the joint is accepted when ``d2 <= gate[j]``."""
+    """Row ``j`` of :func:`update` into ``out[j]`` (a copy of ``PX[j]``, or ``PX`` itself: the rows of
+    the position are read into T first, and each entry is read before it is written - the mirrored
+    writes go to rows already done); T, U (3, n + 1), S, adj (9,) scratch. Returns ``d2``; the joint is
+    accepted when ``d2 <= gate[j]``."""
     n = PX.shape[1]
     o = n - 6
     for a in range(3):
@@ -167,14 +169,13 @@ def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, 
             status = 1
     if stop == 2 or (stop == 1 and status == 1):
         return prior, flags, d2, status
-    out = prior.copy()
     T, U, S, adj = np.empty((3, n + 1)), np.empty((3, n + 1)), np.empty(9), np.empty(9)
     for j in range(J):
-        dj = _update_joint(prior, j, z_pad, Rout, gate, out, T, U, S, adj)
+        dj = _update_joint(prior, j, z_pad, Rout, gate, prior, T, U, S, adj)     # in place: see there
         flags[0, j] = dj <= gate[j]
         if usable[j]:
             d2[j] = dj
-    return out, flags, d2, status | 2
+    return prior, flags, d2, status | 2
 
 
 @njit(**_JIT)
