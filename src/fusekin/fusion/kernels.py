@@ -70,49 +70,44 @@ def _noise_joint(PX, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_v
     return lj
 
 
-#: Flat indices (row-major 3x3) of the adjugate of a symmetric 3x3 matrix read from its lower triangle:
-#: entry k of ``adj(S)`` is ``S[a] S[b] - S[c] S[d]`` with (a, c, b, d) the rows of this table.
-ADJ3 = np.array([
-    [4, 6, 3, 7, 0, 6, 3, 3, 0],    # a
-    [7, 3, 6, 3, 6, 0, 4, 0, 3],    # c
-    [8, 7, 7, 6, 8, 3, 7, 6, 4],    # b
-    [7, 8, 4, 8, 6, 7, 6, 7, 3],    # d
-])
-
-
 @njit(**_JIT)
-def _update_joint(PX, j, z_pad, R, gate, out, T, U, S, adj):
-    """Row ``j`` of :func:`update` into ``out[j]`` (a copy of ``PX[j]``, or ``PX`` itself: the rows of
-    the position are read into T first, and each entry is read before it is written - the mirrored
-    writes go to rows already done); T, U (3, n + 1), S, adj (9,) scratch. Returns ``d2``; the joint is
-    accepted when ``d2 <= gate[j]``."""
+def _update_joint(PX, j, z_pad, R, gate, out, T, U):
+    """Row ``j`` of :func:`update` into ``out[j]`` (a copy of ``PX[j]``, or ``PX`` itself: the position
+    rows are read into T first, and each entry is read before it is written); T, U (3, n + 1) scratch.
+    Returns ``d2``; the joint is accepted when ``d2 <= gate[j]``.
+
+    ``S^-1 = adj(S) / det(S)``, the adjugate from the lower triangle of S (cofactor expansion along the
+    first column), as :func:`fusekin.fusion.moments.update_moments` documents.
+    """
     n = PX.shape[1]
-    o = n - 6
-    for a in range(3):
-        for k in range(n + 1):
-            T[a, k] = PX[j, o + a, k] - z_pad[j, a, k]
-        for b in range(3):
-            S[3 * a + b] = T[a, o + b] + R[j, a, b]
-    for k in range(9):
-        adj[k] = S[ADJ3[0, k]] * S[ADJ3[2, k]] - S[ADJ3[1, k]] * S[ADJ3[3, k]]
-    det = S[0] * adj[0] + S[3] * adj[3] + S[6] * adj[6]
-    for a in range(3):
-        for k in range(n + 1):
-            U[a, k] = adj[3 * a] * T[0, k] + adj[3 * a + 1] * T[1, k] + adj[3 * a + 2] * T[2, k]
-    dj = (T[0, n] * U[0, n] + T[1, n] * U[1, n] + T[2, n] * U[2, n]) / det
+    o, m = n - 6, n + 1
+    X, T0, T1, T2, U0, U1, U2 = PX[j], T[0], T[1], T[2], U[0], U[1], U[2]
+    for k in range(m):
+        T0[k], T1[k], T2[k] = X[o, k], X[o + 1, k], X[o + 2, k]
+    T0[n] -= z_pad[j, 0, n]
+    T1[n] -= z_pad[j, 1, n]
+    T2[n] -= z_pad[j, 2, n]
+    s00, s10, s11 = T0[o] + R[j, 0, 0], T1[o] + R[j, 1, 0], T1[o + 1] + R[j, 1, 1]
+    s20, s21, s22 = T2[o] + R[j, 2, 0], T2[o + 1] + R[j, 2, 1], T2[o + 2] + R[j, 2, 2]
+    a00, a10, a20 = s11 * s22 - s21 * s21, s21 * s20 - s10 * s22, s10 * s21 - s11 * s20
+    a11, a21, a22 = s00 * s22 - s20 * s20, s10 * s20 - s00 * s21, s00 * s11 - s10 * s10
+    det = s00 * a00 + s10 * a10 + s20 * a20
+    for k in range(m):
+        U0[k] = a00 * T0[k] + a10 * T1[k] + a20 * T2[k]
+        U1[k] = a10 * T0[k] + a11 * T1[k] + a21 * T2[k]
+        U2[k] = a20 * T0[k] + a21 * T1[k] + a22 * T2[k]
+    dj = (T0[n] * U0[n] + T1[n] * U1[n] + T2[n] * U2[n]) / det
     if dj <= gate[j]:
         f = 1.0 / det
-        for a in range(3):
-            for k in range(n + 1):
-                U[a, k] *= f
-        # P - Pxz S^-1 Pxz^T is symmetric: its lower triangle, mirrored, and the mean column.
+        for k in range(m):
+            U0[k] *= f
+            U1[k] *= f
+            U2[k] *= f
+        Y = out[j]
         for i in range(n):
-            t0, t1, t2 = T[0, i], T[1, i], T[2, i]
-            for k in range(i + 1):
-                v = PX[j, i, k] - (t0 * U[0, k] + t1 * U[1, k] + t2 * U[2, k])
-                out[j, i, k] = v
-                out[j, k, i] = v
-            out[j, i, n] = PX[j, i, n] - (t0 * U[0, n] + t1 * U[1, n] + t2 * U[2, n])
+            t0, t1, t2 = T0[i], T1[i], T2[i]
+            for k in range(m):
+                Y[i, k] = X[i, k] - (t0 * U0[k] + t1 * U1[k] + t2 * U2[k])
     return dj
 
 
@@ -124,9 +119,9 @@ def update(PX, z_pad, R, gate):
     out = PX.copy()
     accepted = np.zeros(J, np.bool_)
     d2 = np.empty(J)
-    T, U, S, adj = np.empty((3, n + 1)), np.empty((3, n + 1)), np.empty(9), np.empty(9)
+    T, U = np.empty((3, n + 1)), np.empty((3, n + 1))
     for j in range(J):
-        d2[j] = _update_joint(PX, j, z_pad, R, gate, out, T, U, S, adj)
+        d2[j] = _update_joint(PX, j, z_pad, R, gate, out, T, U)
         accepted[j] = d2[j] <= gate[j]
     return out, accepted, d2
 
@@ -169,9 +164,9 @@ def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, 
             status = 1
     if stop == 2 or (stop == 1 and status == 1):
         return prior, flags, d2, status
-    T, U, S, adj = np.empty((3, n + 1)), np.empty((3, n + 1)), np.empty(9), np.empty(9)
+    T, U = np.empty((3, n + 1)), np.empty((3, n + 1))
     for j in range(J):
-        dj = _update_joint(prior, j, z_pad, Rout, gate, prior, T, U, S, adj)     # in place: see there
+        dj = _update_joint(prior, j, z_pad, Rout, gate, prior, T, U)     # in place: see there
         flags[0, j] = dj <= gate[j]
         if usable[j]:
             d2[j] = dj
