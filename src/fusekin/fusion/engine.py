@@ -5,12 +5,13 @@ calls) with the bookkeeping around it, in this order: event merging (:func:`merg
 preparation (:class:`_Blocks`: the sensor frames moved into lab space with their noise covariances a
 block at a time by :func:`fusekin.fusion.ukf.prepare_frames`, vectorised over the block; the events carry
 them to :func:`step`, which gives the same bits as preparing each frame alone), the filter pass
-(:func:`_forward`, the hot loop), the output assembly (the smoother's backward pass over its per-output
-record :class:`fusekin.fusion.smoother.Intervals`, the outputs before the first estimate, the flags) and
-the diagnostics (per-joint counts, reduced a block at a time). The result is a
-:class:`fusekin.skeleton.Skeleton`. Memory grows with the output only (plus the input arrays the caller
-already holds): per sensor frame there is only its place in the event order and a flag, well under 100
-bytes.
+(:func:`_forward` over :func:`_steps`, the hot loop), the output assembly (the smoother's backward pass,
+:func:`_backward`: chunk by chunk, each earlier chunk re-filtered from its checkpoint,
+:class:`fusekin.fusion.smoother.Chunk`; the outputs before the first estimate, the flags) and the
+diagnostics (per-joint counts, reduced a block at a time). The result is a
+:class:`fusekin.skeleton.Skeleton`. Memory beyond the outputs grows with sqrt(K) only (one chunk's record
+and a filter state per checkpoint; the input arrays the caller already holds aside): per sensor frame
+there is only its place in the event order and a flag, well under 100 bytes.
 """
 from __future__ import annotations
 

@@ -10,8 +10,8 @@ sensor's camera space, an affine map, moved into lab space by :func:`fusekin.fus
 are linear, so their unscented transform is exact: it returns the linear Kalman predict and update
 (Julier & Uhlmann 2004, "Unscented filtering and nonlinear estimation", Proc. IEEE 92(3), sec. IV: the
 UT captures the mean and covariance of any linear map exactly). This module computes them in closed form
-- a few batched products of the moment matrix, the 3x3 innovation covariances inverted by their adjugate
-- which gives the numbers of the textbook UKF as filterpy 2.0.0 implements it (the
+(compiled kernels, :mod:`.kernels`: a few products of the moment matrix per joint, the 3x3 innovation
+covariances inverted by their adjugate), which gives the numbers of the textbook UKF as filterpy 2.0.0 implements it (the
 tests check it against the batched UT of :mod:`.sigma_points` and the whole filter against filterpy).
 What is *not* here: where the measurement noise comes from (:mod:`.noise`), the bone constraints
 (:mod:`.constraints`), the filter's events and state (:mod:`.ukf`).
