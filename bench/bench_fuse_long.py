@@ -8,7 +8,7 @@ given length (each tile's times shifted by the trial's span plus one frame; the 
 seams, where the gate may reject a few frames). Runs ``fusekin fuse DIR --trial all --method ukf`` on
 each in a fresh process (reading, alignment, fusion, writing; the kernels loaded from their cache by a
 first short run) and prints its wall time and peak resident set size (``ru_maxrss`` of the child),
-then the cost per extra fused frame and the extra peak memory of the longest against the shortest.
+its CPU time (``ru_utime + ru_stime``), then the cost per extra fused frame and the extra peak memory of the longest against the shortest.
 """
 from __future__ import annotations
 
@@ -61,19 +61,19 @@ def build_session(root: Path, minutes: float) -> Path:
     return d
 
 
-def run_fuse(session: Path, out: Path) -> tuple[float, int]:
-    """Wall seconds and peak RSS (bytes) of one ``fusekin fuse`` in a child process."""
+def run_fuse(session: Path, out: Path) -> tuple[float, float, int]:
+    """Wall seconds, CPU seconds and peak RSS (bytes) of one ``fusekin fuse`` in a child process."""
     probe = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
              "r = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
              "w = time.perf_counter() - t0; sys.stderr.write(r.stderr[-2000:] if r.returncode else ''); "
-             "print(w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
+             "u = resource.getrusage(resource.RUSAGE_CHILDREN); print(w, u.ru_utime + u.ru_stime, u.ru_maxrss, r.returncode)")
     cmd = [sys.executable, "-m", "fusekin", "fuse", str(session), "--trial", "all", "--method", "ukf",
            "--out", str(out)]
     r = subprocess.run([sys.executable, "-c", probe, *cmd], capture_output=True, text=True, check=True)
-    wall, rss, rc = r.stdout.split()
+    wall, cpu, rss, rc = r.stdout.split()
     if rc != "0":
         raise SystemExit(f"fusekin fuse failed on {session}: {r.stderr}")
-    return float(wall), int(rss) * 1024
+    return float(wall), float(cpu), int(rss) * 1024
 
 
 def main(argv=None):
@@ -87,15 +87,16 @@ def main(argv=None):
         rows = []
         for m in args.minutes:
             s = build_session(root, m)
-            wall, rss = run_fuse(s, root / f"out_{m:g}")
+            wall, cpu, rss = run_fuse(s, root / f"out_{m:g}")
             fused = root / f"out_{m:g}" / f"{TRIAL}_fused.csv"
             K = sum(1 for ln in open(fused) if ln[:1].isdigit())
-            rows.append((m, K, wall, rss))
-            print(f"{m:5g} min trial: {K} fused frames, wall {wall:6.1f} s, peak RSS {rss / 2**20:6.0f} MiB")
-    (m0, k0, w0, r0), (m1, k1, w1, r1) = rows[0], rows[-1]
-    per = (w1 - w0) / (k1 - k0) * 1e6
-    print(f"{m1:g} min against {m0:g} min: {per:.0f} us per extra fused frame (bar <= 300), "
-          f"{(r1 - r0) / 1e6:.0f} MB more peak memory (bar <= 60)")
+            rows.append((m, K, wall, cpu, rss))
+            print(f"{m:5g} min trial: {K} fused frames, wall {wall:6.1f} s, CPU {cpu:6.1f} s, "
+                  f"peak RSS {rss / 2**20:6.0f} MiB")
+    (m0, k0, w0, c0, r0), (m1, k1, w1, c1, r1) = rows[0], rows[-1]
+    print(f"{m1:g} min against {m0:g} min, per extra fused frame: {(w1 - w0) / (k1 - k0) * 1e6:.0f} us wall, "
+          f"{(c1 - c0) / (k1 - k0) * 1e6:.0f} us CPU (bar <= 300); {(r1 - r0) / 1e6:.0f} MB more peak memory "
+          f"(bar <= 60)")
 
 
 if __name__ == "__main__":

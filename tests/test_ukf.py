@@ -584,3 +584,15 @@ def test_reacquisition_bookkeeping_changes_nothing_without_an_outage():
     a = fuse_streams(streams, t_out, bone_lengths(), params)
     b = fuse_streams(streams, t_out, bone_lengths(), _with_unconfirmed_sd(params, 0.0))
     assert np.array_equal(a.joints, b.joints) and np.array_equal(a.sd, b.sd)
+
+
+@pytest.mark.parametrize("lag", [False, True])
+def test_tick_prior_is_the_prediction_before_the_constraints(lag):
+    """TickInfo.prior is the moments predicted to the tick, not touched by the bone constraints the
+    tick applies afterwards (with and without the smoother's lag)."""
+    streams = make_streams(duration=0.2, sd=0.01, seed=21)
+    model = ukf.make_model([s[4] for s in streams], bone_lengths(), ukf.load_params(), track_lag=lag)
+    state, _ = ukf.step(None, ukf.Measurement(0.0, 0, streams[0][2][0], streams[0][3][0]), model)
+    new, info = ukf.step(state, ukf.Tick(0.02), model)
+    np.testing.assert_array_equal(info.prior, mo.predict_moments(state.PX, 0.02, model.predictor))
+    assert np.abs(new.x - info.x_prior).max() > 1e-6       # the constraints moved the estimate

@@ -307,7 +307,7 @@ def tick(PX, dt, c3, c2, q, bones_on, pairs, lengths, var, floor, gram, wm, wc, 
     if not bones_on:
         return prior, gather(prior, idx)
     o = PX.shape[1] - 6
-    cur = np.ascontiguousarray(prior[:, o:, o:])
+    cur = prior[:, o:, o:].copy()                  # a copy also without the lag (o = 0): prior is returned
     _apply_bones(cur, pairs, lengths, var, floor, gram, wm, wc, c)
     return prior, gather(cur, idx)
 
