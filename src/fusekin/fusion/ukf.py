@@ -37,12 +37,13 @@ from typing import NamedTuple
 import numpy as np
 
 from fusekin.fusion import constraints as _con
+from fusekin.fusion import kernels as _k
 from fusekin.fusion import reacquire as _rq
 from fusekin.fusion import smoother as _sm
-from fusekin.fusion.moments import Predictor, make_predictor, moments, node_moments, predict_moments, update_moments
+from fusekin.fusion.moments import Predictor, make_predictor, moments, node_index, update_moments
 from fusekin.fusion.motion import MotionModel, load_motion_model
 from fusekin.fusion.noise import NoiseModel, lab_measurements, load_noise_model
-from fusekin.fusion.sigma_points import SigmaWeights, guarded_cholesky, merwe_weights
+from fusekin.fusion.sigma_points import SigmaWeights, merwe_weights
 from fusekin.fusion.visibility import capsule_exclusion, occluded_joints
 from fusekin.models import kinect_model
 
@@ -100,6 +101,8 @@ class FilterModel:
         re-acquired from one sensor and not yet confirmed by another (0: no such bookkeeping).
     sd_scale : ndarray, shape (S, J), or None
         Multiplier of the noise model's sd of each sensor's joints (:mod:`.selfcal`); None: 1.
+    bone_pairs, bone_len : ndarray of int (B, 2), ndarray (B,)
+        ``batches`` one after the other (the order :func:`.constraints.constrain_moments` applies the bones in).
     """
 
     params: FusionParams
@@ -118,6 +121,8 @@ class FilterModel:
     lost_var3: float = np.inf
     unconfirmed_var: float = 0.0
     sd_scale: np.ndarray | None = None
+    bone_pairs: np.ndarray = field(default=None, repr=False)
+    bone_len: np.ndarray = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -172,14 +177,16 @@ def make_model(poses, bone_lengths, params: FusionParams, track_lag: bool = True
         sd_scale = np.asarray(sd_scale, dtype=float)
         if sd_scale.shape != (len(R), len(km.joints)) or not (np.isfinite(sd_scale).all() and (sd_scale > 0).all()):
             raise ValueError(f"sd_scale must be finite and positive, shape ({len(R)}, {len(km.joints)})")
+    batches = tuple((bones[b], lengths[keep][b]) for b in _con.bone_batches(bones))
     return FilterModel(
-        params=params, R_cam=R, t_cam=t, bones=bones, lengths=lengths[keep],
-        batches=tuple((bones[b], lengths[keep][b]) for b in _con.bone_batches(bones)),
+        params=params, R_cam=R, t_cam=t, bones=bones, lengths=lengths[keep], batches=batches,
         w12=w12,
         q=mm.q, exclude=capsule_exclusion(params.noise.capsule_bones, len(km.joints)),
         track_lag=track_lag, predictor=make_predictor(mm.q, track_lag), bone_terms=_con.bone_terms(w12),
         nobody=nobody, lost_var3=3.0 * mm.lost_position_sd ** 2,
         unconfirmed_var=(mm.unconfirmed_position_sd ** 2 if len(R) > 1 else 0.0), sd_scale=sd_scale,
+        bone_pairs=np.concatenate([b for b, _ in batches] + [np.zeros((0, 2), np.int64)]).astype(np.int64),
+        bone_len=np.concatenate([v for _, v in batches] + [np.zeros(0)]),
     )
 
 
@@ -368,13 +375,6 @@ def initial_state(ev: Measurement, model: FilterModel, frame: Frame | None = Non
     return FilterState(float(ev.t), moments(x, P, model.track_lag), occ, -np.inf, hidden, seen=seen)
 
 
-def _predict(state: FilterState, t: float, model: FilterModel):
-    dt = t - state.t
-    if dt > 0:
-        return predict_moments(state.PX, dt, model.predictor), False, t
-    return state.PX, bool(dt < 0), state.t
-
-
 def step(state: FilterState | None, event, model: FilterModel):
     """Advance the filter by one event: the function both the offline and an online fuser call.
 
@@ -418,78 +418,59 @@ def step(state: FilterState | None, event, model: FilterModel):
 def _measure(state: FilterState, ev: Measurement, frame: Frame, model: FilterModel):
     nm = model.params.noise
     s = ev.sensor
-    PX, late, t = _predict(state, ev.t, model)
-    if nm.occlusion and state.hidden[s]:
-        hidden = state.occluded[s]
-        R = np.where(hidden[:, None, None], frame.R_hidden, frame.R)
-        occ = hidden & frame.tracked
-    else:
-        R, occ = frame.R, model.nobody
-    # A lost joint (an outage, a long NotTracked run) has no estimate the visibility model could judge
-    # its measurement by: weigh the re-acquiring measurement as occluded, and look again at the next tick.
-    vis_t, reacq, reacq_t = state.vis_t, state.reacq, state.reacq_t
-    lost = frame.usable & (PX[:, -6, -7] + PX[:, -5, -6] + PX[:, -4, -5] > model.lost_var3)
-    if lost.any():
-        R = np.where(lost[:, None, None], R * nm.occluded_scale ** 2, R)
-        vis_t = -np.inf
-        if model.unconfirmed_var > 0:
-            reacq, reacq_t = _rq.mark(lost, s, t, reacq, reacq_t)
-    gate, seen = frame.gate, state.seen
+    dt = ev.t - state.t
+    late, t = (False, ev.t) if dt > 0 else (bool(dt < 0), state.t)
+    reacq, reacq_t, seen = state.reacq, state.reacq_t, state.seen
     if model.unconfirmed_var > 0:
         reacq, reacq_t, seen = _rq.sensor_returns(frame.usable, reacq, reacq_t, seen, s, t,
                                                   model.params.motion.sensor_absent_s)
-    if reacq is not None:
-        R, PX, gate, reacq, reacq_t = _rq.unconfirmed_measurement(PX, frame, R, reacq, reacq_t, s, t, model)
-    PX, accepted, d2 = update_moments(PX, frame.z_pad, R, gate)
-    if reacq is not None:
-        PX = _rq.keep_uncertain(PX, reacq >= 0, model.unconfirmed_var)
+    # One kernel call: the prediction; the noise (the visibility found at the last tick inflates that of
+    # the hidden Tracked joints; a lost joint - an outage, a long NotTracked run - has no estimate the
+    # visibility model could judge its measurement by: its re-acquiring measurement is weighed as
+    # occluded, and the visibility looked at again at the next tick); the gated update, unless the
+    # re-acquisition bookkeeping must come first (stop: 2 always, 1 if a joint is lost).
+    stop = 2 if reacq is not None else (1 if model.unconfirmed_var > 0 else 0)
+    c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
+    args = (frame.R, frame.R_hidden, state.occluded[s], bool(nm.occlusion and state.hidden[s]), frame.tracked,
+            frame.usable)
+    PX, flags, d2, status = _k.measure(state.PX, dt, c3, c2, model.predictor.q, frame.z_pad, *args,
+                                       frame.gate, model.lost_var3, nm.occluded_scale ** 2, stop)
+    accepted, occ, lost = flags
+    vis_t = state.vis_t
+    if status & 1:
+        vis_t = -np.inf
+        if model.unconfirmed_var > 0:
+            reacq, reacq_t = _rq.mark(lost, s, t, reacq, reacq_t)
+    if not status & 2:
+        R = _k.measurement_noise(PX, *args, model.lost_var3, nm.occluded_scale ** 2)
+        gate = frame.gate
+        if reacq is not None:
+            R, PX, gate, reacq, reacq_t = _rq.unconfirmed_measurement(PX, frame, R, reacq, reacq_t, s, t, model)
+        PX, accepted, d2 = update_moments(PX, frame.z_pad, R, gate)
+        d2 = d2 * frame.usable
+        if reacq is not None:
+            PX = _rq.keep_uncertain(PX, reacq >= 0, model.unconfirmed_var)
     return (FilterState(t, PX, state.occluded, vis_t, state.hidden, state.con_t, reacq, reacq_t, seen),
-            MeasurementInfo(s, frame.usable, accepted, occ, d2 * frame.usable, late, False))
-
-
-def constrain_moments(PX6: np.ndarray, model: FilterModel) -> np.ndarray:
-    """Apply the bone-length pseudo-measurements to moment matrices ``[P | x]`` (J, 6, 7), in the
-    joint-disjoint batches of the model (:mod:`.constraints`); returns a new array."""
-    PX6 = PX6.copy()
-    if not len(model.bones):
-        return PX6
-    mm = model.params.motion
-    var = mm.bone_length_sd ** 2
-    for pairs, lengths in model.batches:
-        G = PX6[pairs]
-        L = guarded_cholesky(G[..., :6], mm.variance_floor)
-        PX6[pairs] += _con.bone_update(G, L, lengths, var, model.bone_terms)[0]
-    return PX6
-
-
-def apply_constraints(x: np.ndarray, P: np.ndarray, model: FilterModel):
-    """Apply the bone-length pseudo-measurements in their joint-disjoint batches.
-
-    Parameters
-    ----------
-    x : ndarray, shape (J, 6)
-    P : ndarray, shape (J, 6, 6)
-    model : FilterModel
-
-    Returns
-    -------
-    x, P : new arrays, same shapes.
-    """
-    PX6 = constrain_moments(moments(x, P), model)
-    return PX6[:, :, 6].copy(), PX6[:, :, :6].copy()
+            MeasurementInfo(s, frame.usable, accepted, occ, d2, late, False))
 
 
 def _tick(state: FilterState | None, ev: Tick, model: FilterModel):
     if state is None:
         return None, None
-    PX, late, t = _predict(state, ev.t, model)
-    info = TickInfo(PX, late)
+    dt = ev.t - state.t
+    late, t = (False, ev.t) if dt > 0 else (bool(dt < 0), state.t)
     con_t = state.con_t
-    if len(model.bones) and t - con_t >= model.params.motion.constraint_period:
-        o = PX.shape[1] - 6
-        PX = constrain_moments(PX[:, o:, o:], model)
+    mm = model.params.motion
+    bones_on = bool(len(model.bones)) and t - con_t >= mm.constraint_period
+    if bones_on:
         con_t = t
-    PX = node_moments(PX, model.track_lag)
+    c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
+    bt = model.bone_terms
+    # One kernel call: the prediction, the bone constraints (every [constraints] period_s), the restart.
+    prior, PX = _k.tick(state.PX, dt, c3, c2, model.predictor.q, bones_on, model.bone_pairs, model.bone_len,
+                        mm.bone_length_sd ** 2, mm.variance_floor, bt.gram, bt.wm, bt.wc, bt.c,
+                        node_index(6 if bones_on else state.PX.shape[1], model.track_lag))
+    info = TickInfo(prior, late)
     nm = model.params.noise
     occ, vis_t, hidden = state.occluded, state.vis_t, state.hidden
     if nm.occlusion and len(nm.capsule_radii) and t - vis_t >= nm.occlusion_period:
