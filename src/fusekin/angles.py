@@ -133,9 +133,23 @@ def joint_angles(R_segments, body_model: dict | None = None) -> np.ndarray:
     model = body_model if body_model is not None else models.body_model()
     R = np.asarray(R_segments, dtype=float)
     rows = _joint_table(model)
-    out = np.full((R.shape[0], len(rows), 3), np.nan)
-    for k, (_, prox, dist, seq) in enumerate(rows):
-        out[:, k] = euler_unwrapped(relative_orientation(R[:, prox], R[:, dist]), seq)
+    N = R.shape[0]
+    out = np.full((N, len(rows), 3), np.nan)
+    groups: dict = {}
+    for k, row in enumerate(rows):
+        groups.setdefault(row[3], []).append(k)
+    # one scipy call per Euler sequence, not per joint (the calls dominate a single frame's cost); each
+    # joint is then unwrapped over its own finite frames, as euler_unwrapped does
+    for seq, ks in groups.items():
+        rel = np.stack([relative_orientation(R[:, rows[k][1]], R[:, rows[k][2]]) for k in ks], axis=1)
+        ok = np.isfinite(rel).all(axis=(-2, -1))
+        if not ok.any():
+            continue
+        ang = np.full((N, len(ks), 3), np.nan)
+        ang[ok] = Rotation.from_matrix(rel[ok]).as_euler(seq)
+        for i, k in enumerate(ks):
+            if ok[:, i].any():
+                out[ok[:, i], k] = np.degrees(np.unwrap(ang[ok[:, i], i], axis=0))
     return out
 
 

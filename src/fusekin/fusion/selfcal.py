@@ -16,6 +16,7 @@ from fusekin.fusion.systematic import (
     SystematicModel,
     correct_stream,
     estimate_biases,
+    hidden_frames,
     group_rms,
     informative_residuals,
     interpolate_in_time,
@@ -27,11 +28,11 @@ from fusekin.models import kinect_model
 from fusekin.skeleton import Skeleton
 
 
-def fast_residuals(stream, t_out, fused, noise, model: SystematicModel):
+def fast_residuals(stream, t_out, fused, noise, model: SystematicModel, hidden=None):
     """A (corrected) stream's residuals against the fused joints with their local mean removed: the
     sensor's jitter plus what the fused joints still carry of it. Returns ``(r, ok)``, (N, J, 3) m and
     (N, J), on the stream's frames (:func:`.systematic.informative_residuals`)."""
-    r, ok = informative_residuals(stream, t_out, fused, noise, model.outlier_m)
+    r, ok = informative_residuals(stream, t_out, fused, noise, model.outlier_m, hidden)
     t = np.asarray(stream.t_ref, dtype=float)
     m, _ = local_mean_on_grid(t, r, ok, t_out, model.window_s)
     r = r - interpolate_in_time(t_out, m, np.where(np.isfinite(t), t, t_out[0]))
@@ -74,7 +75,8 @@ def second_differences(stream, r, ok, idx, rate_hz: float) -> np.ndarray:
     return d2[use]
 
 
-def jitter_estimates(streams, t_out, fused, noise, model: SystematicModel, rate_hz: float = 30.0) -> dict:
+def jitter_estimates(streams, t_out, fused, noise, model: SystematicModel, rate_hz: float = 30.0,
+                     hidden=None) -> dict:
     """Each sensor's jitter, per joint group: 1-sd per lab axis (RMS over the three), m.
 
     Two sensors: the fused joints cancel in the difference of the two sensors' fast residuals at the
@@ -89,7 +91,8 @@ def jitter_estimates(streams, t_out, fused, noise, model: SystematicModel, rate_
     informative frame.
     """
     km = kinect_model()
-    fast = [fast_residuals(s, t_out, fused, noise, model) for s in streams]
+    hidden = hidden if hidden is not None else [None] * len(streams)
+    fast = [fast_residuals(s, t_out, fused, noise, model, h) for s, h in zip(streams, hidden)]
     own = {g: np.array([np.sqrt(trimmed_ms(r[:, idx][ok[:, idx]])) for r, ok in fast])
            for g, idx in km.groups.items()}
     if len(streams) != 2:
@@ -187,13 +190,15 @@ def fuse_self_calibrated(streams, t_out, bone_lengths=None, params: FusionParams
     tic = time.perf_counter()
     scale = None
     for _ in range(rounds):
-        bias, n_eff = estimate_biases(streams, t_out, fused.joints, params.noise, systematic)
+        # the visibility on this round's reference, once per stream (the corrected frames keep their times)
+        hidden = [hidden_frames(s, t_out, fused.joints, params.noise) for s in streams]
+        bias, n_eff = estimate_biases(streams, t_out, fused.joints, params.noise, systematic, hidden)
         corrected = [correct_stream(s, t_out, b) for s, b in zip(streams, bias)]
-        jitter = jitter_estimates(corrected, t_out, fused.joints, params.noise, systematic)
+        jitter = jitter_estimates(corrected, t_out, fused.joints, params.noise, systematic, hidden=hidden)
         if systematic.sensor_shares:
             modelled = [modelled_sd(s, informative_residuals(s, t_out, fused.joints, params.noise,
-                                                             systematic.outlier_m)[1], params.noise)
-                        for s in corrected]
+                                                             systematic.outlier_m, h)[1], params.noise)
+                        for s, h in zip(corrected, hidden)]
             scale = sensor_shares(jitter, modelled)
         fused = fuse_streams(corrected, t_out, bone_lengths, params, sd_scale=scale)
     elapsed = time.perf_counter() - tic

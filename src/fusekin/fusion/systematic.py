@@ -120,7 +120,30 @@ def interpolate_in_time(t_src: np.ndarray, X: np.ndarray, t_dst: np.ndarray) -> 
     return (flat[i] * (1.0 - f) + flat[i + 1] * f).reshape((len(t_dst),) + X.shape[1:])
 
 
-def informative_residuals(stream, reference_t, reference, noise: NoiseModel, outlier_m: float):
+def hidden_frames(stream, reference_t, reference, noise: NoiseModel) -> np.ndarray:
+    """Which joints of each frame the visibility model finds hidden from the stream's sensor, on the
+    reference skeleton: (N, J) bool. Evaluated once per ``[occlusion] period_s`` of frame time and held,
+    as the filter evaluates it (:func:`fusekin.fusion.ukf.step`); all False with the model off."""
+    t = np.asarray(stream.t_ref, dtype=float)
+    J = np.shape(stream.joints)[1]
+    hidden = np.zeros((len(t), J), dtype=bool)
+    if not (noise.occlusion and len(noise.capsule_radii)) or not len(t):
+        return hidden
+    tt = np.where(np.isfinite(t), t, reference_t[0])
+    F = interpolate_in_time(reference_t, reference, tt)
+    exclude = capsule_exclusion(noise.capsule_bones, J)
+    eye = np.asarray(stream.pose.t, dtype=float)[None]
+    last, row = -np.inf, None
+    for i in np.argsort(tt, kind="stable"):
+        if tt[i] - last >= noise.occlusion_period or row is None:
+            if np.isfinite(F[i]).all():
+                row = occluded_joints(eye, F[i], noise.capsule_bones, noise.capsule_radii, exclude, noise.margin)[0]
+            last = tt[i]
+        hidden[i] = row if row is not None else False
+    return hidden
+
+
+def informative_residuals(stream, reference_t, reference, noise: NoiseModel, outlier_m: float, hidden=None):
     """One sensor's lab-space residuals against a reference skeleton, and which frames may inform the
     systematic estimate.
 
@@ -135,6 +158,8 @@ def informative_residuals(stream, reference_t, reference, noise: NoiseModel, out
     noise : NoiseModel
         Its usability rules and the visibility model's capsules.
     outlier_m : float
+    hidden : ndarray of bool, shape (N, J), optional
+        :func:`hidden_frames` if already computed for this stream and reference.
 
     Returns
     -------
@@ -148,11 +173,7 @@ def informative_residuals(stream, reference_t, reference, noise: NoiseModel, out
     finite_t = np.isfinite(t)
     F = interpolate_in_time(reference_t, reference, np.where(finite_t, t, reference_t[0]))
     ok = usable & tracked & finite_t[:, None] & np.isfinite(F).all(axis=-1)
-    if noise.occlusion and len(noise.capsule_radii):
-        exclude = capsule_exclusion(noise.capsule_bones, F.shape[1])
-        eye = np.asarray(stream.pose.t, dtype=float)[None]
-        for i in np.flatnonzero(ok.any(axis=1)):
-            ok[i] &= ~occluded_joints(eye, F[i], noise.capsule_bones, noise.capsule_radii, exclude, noise.margin)[0]
+    ok &= ~(hidden_frames(stream, reference_t, reference, noise) if hidden is None else hidden)
     r = np.where(ok[..., None], z - np.nan_to_num(F), 0.0)
     with np.errstate(invalid="ignore"):
         ok &= np.sqrt((r * r).sum(axis=-1)) <= outlier_m
@@ -254,8 +275,9 @@ def correct_stream(stream, t_out, bias_lab):
     return stream._replace(joints=stream.joints - b @ np.asarray(stream.pose.R, dtype=float))
 
 
-def estimate_biases(streams, reference_t, reference, noise: NoiseModel, model: SystematicModel):
-    """Every sensor's systematic error on the output grid given a reference skeleton.
+def estimate_biases(streams, reference_t, reference, noise: NoiseModel, model: SystematicModel, hidden=None):
+    """Every sensor's systematic error on the output grid given a reference skeleton (``hidden``: each
+    stream's :func:`hidden_frames`, if already computed).
 
     Returns
     -------
@@ -265,8 +287,9 @@ def estimate_biases(streams, reference_t, reference, noise: NoiseModel, model: S
         Frames each estimate rests on.
     """
     means, counts, priors = [], [], []
-    for s in streams:
-        r, ok = informative_residuals(s, reference_t, reference, noise, model.outlier_m)
+    hidden = hidden if hidden is not None else [None] * len(streams)
+    for s, h in zip(streams, hidden):
+        r, ok = informative_residuals(s, reference_t, reference, noise, model.outlier_m, h)
         t = np.asarray(s.t_ref, dtype=float)
         m, n = local_mean_on_grid(t, r, ok, reference_t, model.window_s)
         if model.deviation_m < np.inf:
