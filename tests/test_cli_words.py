@@ -269,7 +269,7 @@ def test_python_dash_m_fusekin():
 
 
 def test_validate_prints_a_short_summary_and_writes_the_tables(tmp_path, capsys):
-    assert main(["validate", EX, "--fusion", "select,ukf", "--out", str(tmp_path)]) == 0
+    assert main(["validate", EX, "--fusion", "select,ukf", "--out", str(tmp_path), "--no-sd"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert out[0].startswith("Pearson r on each movement's primary axis") and len(out) == 6
     assert "| knee_flexion | knee_r xi |" in out[4] and out[-1].startswith(f"wrote 15 files to {tmp_path}")

@@ -213,7 +213,7 @@ def test_angles_with_a_calibration_write_both_and_none_is_unchanged(tmp_path):
     from fusekin.io.outputs import read_table
 
     out_none, out_cal = tmp_path / "none.csv", tmp_path / "mb.csv"
-    args = ["angles", str(EXAMPLE), "--trial", "knee_flexion_r_1", "--fusion", "ukf", "--quiet"]
+    args = ["angles", str(EXAMPLE), "--trial", "knee_flexion_r_1", "--fusion", "ukf", "--quiet", "--no-sd"]
     assert main(args + ["--out", str(out_none)]) == 0
     assert main(args + ["--out", str(out_cal), "--frame-calibration", "mb"]) == 0
     assert main(args + ["--out", str(tmp_path / "none2.csv"), "--frame-calibration", "none"]) == 0
@@ -233,7 +233,7 @@ def test_validate_and_compare_show_calibrated_beside_raw(tmp_path):
     from fusekin.compare import compare_cohort
     from fusekin.validate import validate_cohort
 
-    res = validate_cohort([EXAMPLE], tmp_path / "v", fusions=("ukf",), frame_calibration="mb")
+    res = validate_cohort([EXAMPLE], tmp_path / "v", fusions=("ukf",), frame_calibration="mb", with_sd=False)
     summary = (tmp_path / "v" / "summary.md").read_text()
     assert "Segment-frame calibration (mb)" in summary and "| TP |" in summary
     head = next(ln for ln in summary.splitlines() if ln.startswith("| movement"))

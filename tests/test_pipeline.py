@@ -138,7 +138,7 @@ def test_fuse_cli_writes_fused_csv_with_sd(cohort, tmp_path, capsys):
 
 
 def test_validate_writes_table1_and_figures(cohort, tmp_path):
-    res = validate_cohort(cohort, tmp_path, fusions=("select", "ukf"))
+    res = validate_cohort(cohort, tmp_path, fusions=("select", "ukf"), with_sd=False)   # the tables; the band: test_angle_sd
     assert not res["failures"]
     md = res["tables"]["select"]["knee_flexion"]
     assert "| joint | axis | TP | HH | EB | SP | SF | PM |" in md
@@ -171,7 +171,7 @@ def test_a_broken_trial_does_not_stop_the_others(cohort, tmp_path, capsys):
 
 def test_primary_summary_lists_each_movement_once(cohort, tmp_path):
     from fusekin.report.tables import primary_summary_markdown
-    res = validate_cohort(cohort[:1], tmp_path, fusions=("select",))
+    res = validate_cohort(cohort[:1], tmp_path, fusions=("select",), with_sd=False)
     md = primary_summary_markdown(res["aggregated"])
     rows = [ln for ln in md.splitlines() if ln.startswith("| knee_flexion")]
     assert len(rows) == 1 and "knee_r xi" in rows[0]

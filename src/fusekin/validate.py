@@ -212,7 +212,8 @@ INCOMPLETE_MARKER = "INCOMPLETE"
 
 
 def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progress=None,
-                    filter_name: str = "wavelet", continuous: bool = False, frame_calibration: str = "none") -> dict:
+                    filter_name: str = "wavelet", continuous: bool = False, frame_calibration: str = "none",
+                    with_sd: bool = True) -> dict:
     """Validate sessions and write Table 1 per movement (CSV and Markdown), the per-trial records and
     the mean ± SD curve figures of each movement's primary joint.
 
@@ -235,6 +236,9 @@ def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progr
     frame_calibration : {"none", "mb", "neutral"}
         Also score each technique with its segment-frame calibration, as ``<technique>_<kind>`` beside
         the raw one in every table, and add the calibration's residual to ``summary.md``.
+    with_sd : bool
+        Draw each technique's angle-uncertainty band in the curve figures (:mod:`fusekin.pipeline_sd`;
+        about half of the run's time). The tables do not depend on it.
 
     Returns
     -------
@@ -258,7 +262,7 @@ def validate_cohort(sessions, out_dir, fusions=("select",), jobs: int = 1, progr
     _write(marker, "fusekin validate started here and has not finished: the files in this folder are "
                    "partial. Rerun `fusekin validate`.\n")
     results, failures = _validate_sessions(sessions, fusions, jobs, progress,
-                                           (filter_name, continuous, frame_calibration))
+                                           (filter_name, continuous, frame_calibration, with_sd))
     score = settings()["score"]
     order = calibrated_order(canonical_order(score, joint_names()), frame_calibration)
     files, tables, aggregated = [], {}, {}

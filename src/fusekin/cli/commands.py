@@ -180,7 +180,7 @@ def _cmd_validate(args) -> int:
     res = validate_cohort(args.sessions, args.out, fusions=args.fusion, jobs=args.jobs,
                           progress=ProgressBar("validating trials", enabled=False if args.quiet else None),
                           filter_name=args.filter, continuous=args.continuous,
-                          frame_calibration=args.frame_calibration)
+                          frame_calibration=args.frame_calibration, with_sd=not args.no_sd)
     from fusekin.report.tables import primary_summary_markdown
 
     # a short summary (each movement's primary axis); every table is in the files (summary.md, table1_*)

@@ -257,6 +257,9 @@ def _add_validate(sub, shared) -> None:
     own.add_argument("--jobs", type=_bounded("jobs", int), default=1, help="sessions validated in parallel (default 1)")
     own.add_argument("--continuous", action="store_true",
                      help="continuity-preserving tangents for the axis-only techniques (no branch jumps)")
+    own.add_argument("--no-sd", action="store_true",
+                     help="curve figures without the angle-uncertainty band (about twice as fast; the tables "
+                          "are the same)")
     _command(sub, "validate", _cmd_validate, [own, shared.filter, shared.framecal, shared.quiet],
              help="the study's Table 1 (Pearson r, RMSE) per movement, and curve figures",
              description="For every trial of every session: angles of each technique and of the marker "
