@@ -307,6 +307,12 @@ def test_warnings_are_one_line_without_the_source_line(tmp_path):
     assert done.returncode == 0 and lines and all(ln.startswith("fusekin: warning: ") for ln in lines), done.stderr
 
 
+def _default_sigint() -> None:
+    """In the child: Ctrl-C as a terminal delivers it. A suite started in the background of a
+    non-interactive shell inherits SIGINT ignored, and Python then never raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _started(proc) -> None:
     """Wait until the CLI has loaded numpy (its handler is installed before that)."""
     for _ in range(2000):
@@ -324,7 +330,7 @@ def test_ctrl_c_during_start_up_is_one_line_and_130():
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
     for delay in (0.0, 0.3):
         p = subprocess.Popen([sys.executable, "-m", "fusekin.cli", "inspect", str(EXAMPLE)], env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
         _started(p)
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
@@ -338,7 +344,7 @@ def test_ctrl_c_with_jobs_2_stops_the_workers(tmp_path):
         shutil.copytree(EXAMPLE, tmp_path / f"S{k}")
     p = subprocess.Popen([sys.executable, "-m", "fusekin.cli", "validate", str(tmp_path / "S1"), str(tmp_path / "S2"),
                           "--out", str(tmp_path / "o"), "--jobs", "2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
+                         text=True, start_new_session=True, preexec_fn=_default_sigint)
     deadline = time.time() + 60
     while time.time() < deadline and len(_children(p.pid)) < 2:
         time.sleep(0.05)
@@ -381,7 +387,7 @@ def test_ctrl_c_during_simulate_with_jobs_2_stops_the_workers(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
     p = subprocess.Popen([sys.executable, "-m", "fusekin.cli", "simulate", "default", "-o", str(tmp_path / "c"),
                           "--subjects", "4", "--jobs", "2"], env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_default_sigint)
     deadline = time.time() + 60
     while time.time() < deadline and len(_children(p.pid)) < 2:
         time.sleep(0.05)
