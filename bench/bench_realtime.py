@@ -47,6 +47,8 @@ def replay_timed(path, header, use_numpy: bool):
     if use_numpy:
         for k in saved:
             setattr(realtime, k, getattr(np_ukf, k))
+        # the frozen filter predates the per-sensor noise shares; the plain fuser passes None
+        realtime.make_model = lambda *a, sd_scale=None, **k: np_ukf.make_model(*a, **k)
     try:
         fuser = realtime.OnlineFuser(header.sensors, header.poses, header.bone_lengths)
         it = iter_skeleton_messages(path, header)

@@ -124,7 +124,8 @@ def test_output_angles_are_what_the_live_path_computed(live):
     for (_, m), a in zip(msgs[ANGLES_TOPIC], res.angles, strict=True):
         assert [x["name"] for x in m["angles"]] == res.names and m["technique"] == "TP"
         np.testing.assert_array_equal(np.array([x["value_deg"] for x in m["angles"]], float), a.ravel())
-        assert all(x["sd_deg"] is None for x in m["angles"])           # not computed yet: null
+        sd = np.array([np.nan if x["sd_deg"] is None else x["sd_deg"] for x in m["angles"]], float)
+        assert (np.isfinite(sd) == np.isfinite(a.ravel())).all() and (sd[np.isfinite(sd)] > 0).all()
     assert np.isfinite(res.angles).all() and np.abs(res.angles).max() > 1.0
 
 
@@ -176,7 +177,7 @@ def test_tick_angles_applies_a_segment_calibration_on_the_right():
     from fusekin.models import body_model
     j = np.random.default_rng(2).normal(size=(1, 25, 3))
     raw, sd = tick_angles(j, np.zeros((1, 25, 3, 3)))
-    assert np.isnan(sd).all()
+    assert np.nanmax(sd) == 0.0                                        # no joint uncertainty, no angle sd
     model = body_model()
     segs, joints = list(model["segment"]), list(model["joint"])
     knee, hip = joints.index("knee_r"), joints.index("hip_r")
@@ -323,3 +324,19 @@ def test_a_camera_space_stream_gets_its_camera_frame_id_and_the_y_vertical(tmp_p
     sk = res.replay.skeleton
     R, _ = kinect_segment_frames(sk.joints @ technique_space("y").T, "HH")
     np.testing.assert_allclose(res.angles, joint_angles(R), atol=1e-9, rtol=0)
+
+
+def test_tick_sd_is_the_offline_unscented_transform_of_that_tick():
+    """The live sd of a tick is the offline angle sd (fusekin.angle_sd through the technique's path)
+    of the same skeleton and covariance, calibrated or not."""
+    from fusekin.angle_sd import angle_sd
+    from fusekin.kinematics import technique_angles_of
+    rng = np.random.default_rng(5)
+    j = rng.normal(scale=0.3, size=(1, 25, 3)) + [0.0, 0.0, 1.0]
+    A = rng.normal(scale=0.01, size=(1, 25, 3, 3))
+    cov = A @ np.swapaxes(A, -1, -2)
+    Q = technique_space("z")
+    a, sd = tick_angles(j, cov, space=Q)
+    ref = angle_sd(j, cov, technique_angles_of("TP", vertical="z"), memoryless=True)
+    np.testing.assert_allclose(sd, ref, rtol=1e-9, atol=1e-12)
+    assert np.nanmin(sd) > 0.0

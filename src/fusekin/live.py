@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fusekin.angle_sd import angle_sd
 from fusekin.angles import angle_columns, joint_angles
 from fusekin.errors import OutputError
 from fusekin.frames.kinect import METHODS, kinect_segment_frames
@@ -46,9 +47,9 @@ def tick_angles(joints, cov, calibration=None, *, method: str = DEFAULT_TECHNIQU
     ----------
     joints : array_like, shape (1, 25, 3)
         Fused joints, m (lab space), NaN where unknown.
-    cov : array_like, shape (1, 25, 3, 3)
-        Their covariance, m^2, in the joints' space (before ``space``: rotated there as
-        ``space @ cov @ space.T``); not used yet: the sd is not computed, see Returns.
+    cov : array_like, shape (1, 25, 3, 3), or None
+        Their covariance, m^2, in the joints' space (rotated into ``space`` as ``space @ cov @ space.T``);
+        None: no sd.
     calibration : array_like, shape (S, 3, 3), optional
         Per segment a constant rotation C applied to the Kinect-derived frame as ``R C`` (a
         segment-frame calibration; None: the raw frames).
@@ -66,25 +67,34 @@ def tick_angles(joints, cov, calibration=None, *, method: str = DEFAULT_TECHNIQU
         Degrees, per joint its Euler sequence (:func:`fusekin.angles.joint_angles`), wrapped to the
         sequence's principal range (:class:`LiveAngles` unwraps them over ticks); NaN where undefined.
     sd : ndarray, shape (1, J, 3)
-        Degrees: NaN (the propagation of ``cov`` is not computed yet).
+        Degrees, 1-sigma: ``cov`` propagated through the same frames and angles by
+        :func:`fusekin.angle_sd.angle_sd` (the unscented transform of the offline sd); NaN without ``cov``.
 
     Examples
     --------
     >>> import numpy as np
     >>> j = np.random.default_rng(1).normal(size=(1, 25, 3))
     >>> a, sd = tick_angles(j, np.zeros((1, 25, 3, 3)))
-    >>> a.shape, bool(np.isnan(sd).all())
-    ((1, 10, 3), True)
+    >>> a.shape, float(np.nanmax(sd))
+    ((1, 10, 3), 0.0)
     """
     model = body_model() if model is None else model
     j = np.asarray(joints, dtype=float)
-    if space is not None:
-        j = j @ np.asarray(space, dtype=float).T
-    R, _ = kinect_segment_frames(j, method, model)
-    if calibration is not None:
-        R = R @ np.asarray(calibration, dtype=float)
-    angles = joint_angles(R, model)
-    return angles, np.full_like(angles, np.nan)
+    Q = np.eye(3) if space is None else np.asarray(space, dtype=float)
+    C = None if calibration is None else np.asarray(calibration, dtype=float)
+
+    def angles_of(x):
+        R, _ = kinect_segment_frames(x, method, model)
+        return joint_angles(R if C is None else R @ C, model)
+
+    j = j @ Q.T
+    angles = angles_of(j)
+    if cov is None:
+        return angles, np.full_like(angles, np.nan)
+    # the offline sd's unscented transform (fusekin.angle_sd), on this tick alone: the frames of a
+    # tick depend on that tick only (no --continuous online)
+    sd = angle_sd(j, Q @ np.asarray(cov, dtype=float) @ Q.T, angles_of, memoryless=True)
+    return angles, sd
 
 
 def angle_names(model: dict | None = None) -> list[str]:
@@ -203,7 +213,7 @@ def replay_live(path, out, method: str = DEFAULT_TECHNIQUE, speed: float | None 
     angles, sds, cost = [], [], []
     record = {"input": Path(path).name, "rate_hz": rate_hz, "space": header.space,
               "calibration": "none" if calibration is None else "given",
-              "sd_deg": "not computed (null)"}
+              "sd_deg": "1-sigma, deg: the fused covariance through the unscented transform of fusekin.angle_sd (null where undefined)"}
     with fused_mcap_output(out, live.names, method, header.time_origin_s, frame_id, record) as w:
         def sink(ticks):
             for f in ticks:

@@ -10,7 +10,7 @@ are unchanged and not repeated here):
   as ``fused.csv``) and ``flags`` (:attr:`fusekin.skeleton.Skeleton.flags`);
 * ``/fused/angles``, encoding ``json``, schema ``fusekin.JointAngles`` (:data:`ANGLES_SCHEMA`): ``t_s``,
   the ``technique`` and one ``{"name": "<joint>:<axis>", "value_deg", "sd_deg"}`` per angle (``null``
-  where undefined or, for ``sd_deg``, not computed);
+  where undefined; ``sd_deg`` the 1-sigma uncertainty, :func:`fusekin.live.tick_angles`);
 * ``/fused/scene``, encoding ``protobuf``, schema ``foxglove.SceneUpdate`` (its ``FileDescriptorSet``
   from the ``foxglove-schemas-protobuf`` package): one entity ``fused_skeleton`` per tick in frame
   :data:`FRAME_ID`, a sphere per joint and a line list of the Kinect bones, which Foxglove's 3D panel
