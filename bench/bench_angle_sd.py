@@ -11,7 +11,7 @@ repository). Per movement trial (first repetitions of every movement first, as b
   frames and Euler decomposition by the unscented transform), on the reference's frames (100 Hz);
 * the TRUE angle of a technique: the same technique applied to the simulator's true joint centres
   (``truth/<trial>.npz`` ``joints``: the anatomical point behind each Kinect joint, on the same frames),
-  through the same :func:`fusekin.pipeline.technique_angles_of`. Not the marker-based reference angles
+  through the same :func:`fusekin.kinematics.technique_angles_of`. Not the marker-based reference angles
   (``truth`` ``angles`` or MB): Kinect-derived segment frames differ from the anatomical ones by
   constant rotations (which joints define an axis) that no sd of the joints can cover; what the sd
   claims to cover is the error of the technique's angle caused by the joints' error;
@@ -36,7 +36,8 @@ import numpy as np
 from fusekin.angle_sd import wrap_deg
 from fusekin.io.session import read_session
 from fusekin.models import body_model_for, joint_names, kinect_model, movements
-from fusekin.pipeline import SessionRun, primary_of, technique_angles_of
+from fusekin.kinematics import technique_angles_of
+from fusekin.pipeline import SessionRun, primary_of
 from fusekin.align import uncalibrated_sd
 from fusekin.pipeline_sd import fusion_cov, interp_linear, trial_angle_sd
 from fusekin.simulate.truth import load_trial_truth

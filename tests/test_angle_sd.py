@@ -14,7 +14,7 @@ from fusekin.angles import euler_unwrapped
 from fusekin.io import read
 from fusekin.io.outputs import read_output
 from fusekin.models import joint_names, kinect_model
-from fusekin.pipeline import technique_angles_of
+from fusekin.kinematics import technique_angles_of
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "session_S01"
 JOINTS = joint_names()

@@ -26,8 +26,7 @@ from fusekin.fusion.recording import fuse_recording
 from fusekin.fusion.selfcal import fuse_self_calibrated
 from fusekin.io import read, reader_for
 from fusekin.io.session import Session, Trial, check_marker_names
-from fusekin.kinematics import (TECHNIQUES, check_frame_calibration, frame_calibration, kinect_angles, mb_targets,
-                                technique_angles_of, technique_space)  # noqa: F401 (technique_angles_of re-exported)
+from fusekin.kinematics import TECHNIQUES, check_frame_calibration, frame_calibration, kinect_angles, mb_targets, technique_space
 from fusekin.models import body_model_for, kinect_model, markerset as load_markerset, movements, segment_names
 from fusekin.preprocess import FILTERS, fill_gaps, resample_cubic, smooth
 from fusekin.recording import KinectRecording, MarkerRecording
@@ -497,4 +496,5 @@ def _fuse_mcap_streams(path: Path, header, recs: dict) -> Skeleton:
 
 __all__ = ["FILTERS", "FUSIONS", "SessionRun", "TECHNIQUES", "TrialAngles", "bone_lengths_from_static", "calibration_for",
            "combine", "fuse_file", "is_fusion", "is_recording_file", "kinect_angles", "primary_of",
-           "read_and_align", "read_trial", "read_trials", "reference_angles", "technique_angles_of", "trial_angles", "trial_times"]
+           "read_and_align", "read_trial", "read_trials", "reference_angles", "trial_angles",
+           "trial_times"]

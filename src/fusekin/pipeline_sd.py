@@ -1,5 +1,5 @@
 """Each trial angle's standard deviation: the covariance every fusion already has for its joints, through
-the techniques' joints -> segment frames -> angles path (:func:`fusekin.pipeline.technique_angles_of`)
+the techniques' joints -> segment frames -> angles path (:func:`fusekin.kinematics.technique_angles_of`)
 by the unscented transform of :mod:`fusekin.angle_sd`.
 
 The joint covariance per fusion (lab space, on the combined skeleton's 30 Hz grid):
@@ -30,7 +30,8 @@ import numpy as np
 from fusekin.align import uncalibrated_sd
 from fusekin.angle_sd import angle_sd
 from fusekin.fusion.noise import lab_measurements, load_noise_model
-from fusekin.pipeline import TECHNIQUES, SessionRun, _each_on_grid, technique_angles_of
+from fusekin.kinematics import technique_angles_of
+from fusekin.pipeline import TECHNIQUES, SessionRun, _each_on_grid
 from fusekin.skeleton import Skeleton
 
 

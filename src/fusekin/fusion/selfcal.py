@@ -75,9 +75,9 @@ def second_differences(stream, r, ok, idx, rate_hz: float) -> np.ndarray:
     return d2[use]
 
 
-def jitter_estimates(streams, t_out, fused, noise, model: SystematicModel, rate_hz: float = 30.0,
-                     hidden=None) -> dict:
-    """Each sensor's jitter, per joint group: 1-sd per lab axis (RMS over the three), m.
+def jitter_estimates(streams, fast, t_out, rate_hz: float = 30.0) -> dict:
+    """Each sensor's jitter, per joint group: 1-sd per lab axis (RMS over the three), m, from each
+    stream's :func:`fast_residuals` ``fast`` (a list of ``(r, ok)``).
 
     Two sensors: the fused joints cancel in the difference of the two sensors' fast residuals at the
     same output (each frame binned to its nearest output), whose variance is ``J_1 + J_2`` exactly
@@ -91,8 +91,6 @@ def jitter_estimates(streams, t_out, fused, noise, model: SystematicModel, rate_
     informative frame.
     """
     km = kinect_model()
-    hidden = hidden if hidden is not None else [None] * len(streams)
-    fast = [fast_residuals(s, t_out, fused, noise, model, h) for s, h in zip(streams, hidden)]
     own = {g: np.array([np.sqrt(trimmed_ms(r[:, idx][ok[:, idx]])) for r, ok in fast])
            for g, idx in km.groups.items()}
     if len(streams) != 2:
@@ -194,11 +192,10 @@ def fuse_self_calibrated(streams, t_out, bone_lengths=None, params: FusionParams
         hidden = [hidden_frames(s, t_out, fused.joints, params.noise) for s in streams]
         bias, n_eff = estimate_biases(streams, t_out, fused.joints, params.noise, systematic, hidden)
         corrected = [correct_stream(s, t_out, b) for s, b in zip(streams, bias)]
-        jitter = jitter_estimates(corrected, t_out, fused.joints, params.noise, systematic, hidden=hidden)
+        fast = [fast_residuals(s, t_out, fused.joints, params.noise, systematic, h) for s, h in zip(corrected, hidden)]
+        jitter = jitter_estimates(corrected, fast, t_out)
         if systematic.sensor_shares:
-            modelled = [modelled_sd(s, informative_residuals(s, t_out, fused.joints, params.noise,
-                                                             systematic.outlier_m, h)[1], params.noise)
-                        for s, h in zip(corrected, hidden)]
+            modelled = [modelled_sd(s, ok, params.noise) for s, (_, ok) in zip(corrected, fast)]
             scale = sensor_shares(jitter, modelled)
         fused = fuse_streams(corrected, t_out, bone_lengths, params, sd_scale=scale)
     elapsed = time.perf_counter() - tic

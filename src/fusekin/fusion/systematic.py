@@ -70,21 +70,27 @@ class SystematicModel:
     iterations : int
         Estimate-and-refilter rounds (0: the plain filter).
     deviation_m : float
-        Frames farther than this from the first local mean are left out of the second, m (inf: no
-        reweighting).
+        Frames farther than this from the first local mean are left out of the second, m (``inf`` in the
+        file: no reweighting).
     sensor_shares : bool
         Also weigh each sensor by its measured share of the jitter (:func:`fusekin.fusion.selfcal.sensor_shares`).
     """
 
-    enabled: bool = True
-    sd: float = 0.02
-    line_of_sight_sd: float = 0.02
-    window_s: float = 1.0
-    jitter_sd: float = 0.01
-    outlier_m: float = 0.25
-    iterations: int = 2
-    sensor_shares: bool = True
-    deviation_m: float = 0.05
+    # no defaults: the values are the model file's (models/noise/kinect_v2.toml [systematic])
+    enabled: bool
+    sd: float
+    line_of_sight_sd: float
+    window_s: float
+    jitter_sd: float
+    outlier_m: float
+    iterations: int
+    sensor_shares: bool
+    deviation_m: float
+
+
+#: The plain filter: no systematic estimate (a noise model file without ``[systematic]``).
+DISABLED = SystematicModel(enabled=False, sd=np.nan, line_of_sight_sd=np.nan, window_s=np.nan, jitter_sd=np.nan,
+                           outlier_m=np.nan, iterations=0, sensor_shares=False, deviation_m=np.nan)
 
 
 def load_systematic_model(name: str = "noise/kinect_v2") -> SystematicModel:
@@ -93,19 +99,18 @@ def load_systematic_model(name: str = "noise/kinect_v2") -> SystematicModel:
     d = load_model(name).get("systematic")
     src = name if str(name).endswith(".toml") else models_dir() / f"{name}.toml"
     if d is None:
-        return SystematicModel(enabled=False, iterations=0)
+        return DISABLED
     try:
         m = SystematicModel(
             enabled=bool(d["enabled"]), sd=float(d["sd_m"]), line_of_sight_sd=float(d["line_of_sight_sd_m"]),
             window_s=float(d["window_s"]), jitter_sd=float(d["jitter_sd_m"]), outlier_m=float(d["outlier_m"]),
             iterations=int(d["iterations"]), sensor_shares=bool(d["sensor_shares"]),
-            deviation_m=float(d.get("deviation_m", np.inf)))
+            deviation_m=float(d["deviation_m"]))
     except KeyError as exc:
         raise FormatError(src, f"[systematic]: missing key {exc.args[0]!r}") from None
     if not (m.sd > 0 and m.line_of_sight_sd > 0 and m.window_s > 0 and m.jitter_sd > 0 and m.outlier_m > 0
-            and m.iterations >= 0):
-        raise FormatError(src, "[systematic]: sds, window and outlier distance must be positive, "
-                               "iterations at least 0")
+            and m.deviation_m > 0 and m.iterations >= 0):
+        raise FormatError(src, "[systematic]: sds, window and distances must be positive, iterations at least 0")
     return m
 
 
