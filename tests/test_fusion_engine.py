@@ -286,12 +286,12 @@ def test_step_is_the_offline_filter():
 
 
 def test_memory_grows_with_the_output_not_with_the_frames():
-    t_out = np.arange(0.5, 29.5, 1.0)                  # 29 outputs
+    t_out = np.arange(0.5, 299.5, 10.0)                # 30 outputs
     peaks = {}
     for rate in (3.0, 30.0):
-        # 30 s: even at 3 Hz a stream fills the engine's blocks of prepared frames, whose (bounded) size
-        # must not count as memory per frame
-        streams = make_streams(duration=30.0, sd=0.01, seed=19)
+        # 300 s: even at 3 Hz the streams fill the engine's segments of prepared frames, whose (bounded)
+        # size must not count as memory per frame
+        streams = make_streams(duration=300.0, sd=0.01, seed=19)
         step_ = round(30 / rate)
         streams = [with_frames(s, keep=slice(None, None, step_)) for s in streams]
         n_frames = sum(len(s[1]) for s in streams)

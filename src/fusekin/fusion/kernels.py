@@ -43,9 +43,20 @@ def _predict_joint(PX, out, j, dt, c3, c2, qj):
 
 
 @njit(**_JIT)
-def predict(PX, dt, c3, c2, q):
-    """``F PX Fc + Q(dt)`` of :func:`fusekin.fusion.moments.predict_moments` (``c3 = dt^3/3``,
-    ``c2 = dt^2/2``, ``q`` (J,) the CWNA intensities); returns a new (J, n, n + 1) array."""
+def cwna_terms(dt):
+    """``dt^3 / 3`` and ``dt^2 / 2`` of the CWNA process noise (0 for ``dt <= 0``), computed here only,
+    so that every caller (:func:`fusekin.fusion.ukf.step`, the compiled loop of :mod:`.loop`) gets the
+    same bits."""
+    if dt > 0:
+        return dt * dt * dt / 3.0, dt * dt / 2.0
+    return 0.0, 0.0
+
+
+@njit(**_JIT)
+def predict(PX, dt, q):
+    """``F PX Fc + Q(dt)`` of :func:`fusekin.fusion.moments.predict_moments` (``q`` (J,) the CWNA
+    intensities); returns a new (J, n, n + 1) array."""
+    c3, c2 = cwna_terms(dt)
     out = PX.copy()
     for j in range(PX.shape[0]):
         _predict_joint(PX, out, j, dt, c3, c2, q[j])
@@ -138,7 +149,7 @@ def measurement_noise(PX, R, R_hidden, hidden, use_hidden, tracked, usable, lost
 
 
 @njit(**_JIT)
-def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, usable, gate, lost_var3, scale2,
+def measure(PX, dt, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, usable, gate, lost_var3, scale2,
             stop):
     """One measurement step in one call: :func:`predict` (``dt > 0``), the noise of each joint
     (:func:`_noise_joint`) and :func:`update` - unless ``stop`` is 2, or 1 and a joint is lost (the
@@ -150,6 +161,7 @@ def measure(PX, dt, c3, c2, q, z_pad, R, R_hidden, hidden, use_hidden, tracked, 
     bit 1: updated). Few returned arrays: each costs a Python object.
     """
     J, n = PX.shape[0], PX.shape[1]
+    c3, c2 = cwna_terms(dt)
     prior = PX.copy()
     if dt > 0:
         for j in range(J):
@@ -295,11 +307,12 @@ def _apply_bones(out, pairs, lengths, var, floor, gram, wm, wc, c):
 
 
 @njit(**_JIT)
-def tick(PX, dt, c3, c2, q, bones_on, pairs, lengths, var, floor, gram, wm, wc, c, idx):
+def tick(PX, dt, q, bones_on, pairs, lengths, var, floor, gram, wm, wc, c, idx):
     """A tick's moments in one call: :func:`predict` (``dt > 0``) gives the prior; then, if
     ``bones_on``, :func:`bones` on its current state (J, 6, 7); then :func:`gather` with ``idx``
     (:func:`fusekin.fusion.moments.node_moments`' table for the (J, 6, 7) or the prior's layout).
     Returns the prior and the node's moments (new arrays)."""
+    c3, c2 = cwna_terms(dt)
     prior = PX.copy()
     if dt > 0:
         for j in range(PX.shape[0]):

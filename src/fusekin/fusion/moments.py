@@ -111,7 +111,7 @@ def predict_moments(PX: np.ndarray, dt: float, pred: Predictor) -> np.ndarray:
         [dt^2/2 I, dt I]]`` the CWNA noise of :mod:`.motion`) - the moments the unscented transform of
         the linear transition returns. Compiled (:func:`fusekin.fusion.kernels.predict`).
     """
-    return _k.predict(PX, dt, dt ** 3 / 3.0, dt ** 2 / 2.0, pred.q)
+    return _k.predict(PX, float(dt), pred.q)
 
 
 def update_moments(PX: np.ndarray, z_pad: np.ndarray, R: np.ndarray, gate):

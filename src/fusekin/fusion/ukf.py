@@ -221,18 +221,25 @@ def prepare_frames(joints, state, sensor: int, model: FilterModel) -> Frame:
         (:func:`fusekin.fusion.noise.lab_measurements`): a frame prepared alone or in a block gives the
         same bits.
     """
+    z, *rest = prepare_measurements(joints, state, sensor, model)
+    z_pad = np.zeros(z.shape + (model.n + 1,))
+    z_pad[..., model.n] = z
+    return Frame(z_pad, *rest)
+
+
+def prepare_measurements(joints, state, sensor: int, model: FilterModel):
+    """:func:`prepare_frames` with the lab-space measurements ``z`` (..., J, 3), m, in place of
+    ``z_pad``: ``z, R, R_hidden, usable, tracked, gate`` (what the compiled event loop takes,
+    :mod:`.loop`)."""
     nm = model.params.noise
     z, R, usable, tracked = lab_measurements(joints, state, model.R_cam[sensor], model.t_cam[sensor], nm)
     if model.sd_scale is not None:
         R = R * (model.sd_scale[sensor] ** 2)[:, None, None]
     tracked &= usable
-    n = model.n
-    z_pad = np.zeros(z.shape + (n + 1,))
-    z_pad[..., n] = z
     # A hidden Tracked joint's sd is scaled by occluded_scale (noise.measurement_variance: the larger
     # of the scales applies, and a Tracked joint has none other).
     R_hidden = R * np.where(tracked, nm.occluded_scale ** 2, 1.0)[..., None, None]
-    return Frame(z_pad, R, R_hidden, usable, tracked, np.where(usable, nm.gate_d2, -1.0))
+    return z, R, R_hidden, usable, tracked, np.where(usable, nm.gate_d2, -1.0)
 
 
 class Measurement(NamedTuple):
@@ -430,10 +437,9 @@ def _measure(state: FilterState, ev: Measurement, frame: Frame, model: FilterMod
     # occluded, and the visibility looked at again at the next tick); the gated update, unless the
     # re-acquisition bookkeeping must come first (stop: 2 always, 1 if a joint is lost).
     stop = 2 if reacq is not None else (1 if model.unconfirmed_var > 0 else 0)
-    c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
     args = (frame.R, frame.R_hidden, state.occluded[s], bool(nm.occlusion and state.hidden[s]), frame.tracked,
             frame.usable)
-    PX, flags, d2, status = _k.measure(state.PX, dt, c3, c2, model.predictor.q, frame.z_pad, *args,
+    PX, flags, d2, status = _k.measure(state.PX, dt, model.predictor.q, frame.z_pad, *args,
                                        frame.gate, model.lost_var3, nm.occluded_scale ** 2, stop)
     accepted, occ, lost = flags
     vis_t = state.vis_t
@@ -464,10 +470,9 @@ def _tick(state: FilterState | None, ev: Tick, model: FilterModel):
     bones_on = bool(len(model.bones)) and t - con_t >= mm.constraint_period
     if bones_on:
         con_t = t
-    c3, c2 = (dt ** 3 / 3.0, dt ** 2 / 2.0) if dt > 0 else (0.0, 0.0)
     bt = model.bone_terms
     # One kernel call: the prediction, the bone constraints (every [constraints] period_s), the restart.
-    prior, PX = _k.tick(state.PX, dt, c3, c2, model.predictor.q, bones_on, model.bone_pairs, model.bone_len,
+    prior, PX = _k.tick(state.PX, dt, model.predictor.q, bones_on, model.bone_pairs, model.bone_len,
                         mm.bone_length_sd ** 2, mm.variance_floor, bt.gram, bt.wm, bt.wc, bt.c,
                         node_index(6 if bones_on else state.PX.shape[1], model.track_lag))
     info = TickInfo(prior, late)
