@@ -10,7 +10,8 @@ every output, visibility every 0.1 s; outputs at 30 Hz, whose ticks run inside t
 them). Prints the median, 99th percentile and maximum per frame, as wall time (perf_counter: includes
 being preempted on a shared machine) and as this process's CPU time (process_time), the real-time
 factor (stream seconds per second of decode + fuse), and the same with the frozen numpy filter
-(bench/numpy_baseline; the online fuser's ``step`` and model swapped for its own). Also checks that
+(bench/numpy_baseline, driven per event as ``OnlineFuser`` drove ``step`` before the compiled loop:
+:class:`NumpyOnline`). Also checks that
 the online outputs equal ``fuse_streams(smooth=False)`` on the same frames. One process, one thread:
 one core. Timings are only comparable within one run on one machine.
 
@@ -41,31 +42,58 @@ from fusekin.fusion.engine import fuse_streams  # noqa: E402
 from fusekin.io.mcap import SensorStream, iter_skeleton_messages, open_skeleton_mcap, write_skeleton_mcap  # noqa: E402
 
 
+class NumpyOnline:
+    """The online fuser's filter as it was before the kernels and the compiled loop: ``step`` of the
+    frozen numpy filter per event (the ticks a frame passes, then the frame), the same events and
+    output times as ``OnlineFuser`` (no offsets, no self-calibration: the plain fuser)."""
+
+    def __init__(self, header, rate_hz: float = 30.0):
+        self.model = np_ukf.make_model([header.poses[s] for s in header.sensors], header.bone_lengths,
+                                       np_ukf.load_params(), track_lag=False)
+        self.index = {s: i for i, s in enumerate(header.sensors)}
+        self.state, self.t0, self.k, self.period = None, None, 0, 1.0 / rate_hz
+
+    def _tick(self, tau):
+        self.state, _ = np_ukf.step(self.state, np_ukf.Tick(tau), self.model)
+        self.k += 1
+        return self.state.PX[:, :3, -1].copy()
+
+    def push(self, t, sensor, joints, state):
+        out = []
+        if self.t0 is not None:
+            while self.t0 + self.k * self.period < t:
+                out.append(self._tick(self.t0 + self.k * self.period))
+        before = self.state
+        self.state, _ = np_ukf.step(self.state, np_ukf.Measurement(float(t), self.index[sensor], np.asarray(joints, float),
+                                                                   np.asarray(state)), self.model)
+        if before is None and self.state is not None:
+            self.t0, self.k = float(self.state.t), 0
+        return out
+
+    def flush(self, t_end):
+        out = []
+        if self.t0 is not None:
+            while self.t0 + self.k * self.period <= t_end + 1e-12:
+                out.append(self._tick(self.t0 + self.k * self.period))
+        return out
+
+
 def replay_timed(path, header, use_numpy: bool):
     """Decode + push per frame; returns wall and CPU seconds per frame (N,), the outputs, the stream span."""
-    saved = {k: getattr(realtime, k) for k in ("make_model", "step", "Measurement", "Tick")}
-    if use_numpy:
-        for k in saved:
-            setattr(realtime, k, getattr(np_ukf, k))
-        # the frozen filter predates the per-sensor noise shares; the plain fuser passes None
-        realtime.make_model = lambda *a, sd_scale=None, **k: np_ukf.make_model(*a, **k)
-    try:
-        fuser = realtime.OnlineFuser(header.sensors, header.poses, header.bone_lengths)
-        it = iter_skeleton_messages(path, header)
-        wall, cpu, frames, ts = [], [], [], []
-        while True:
-            w0, c0 = time.perf_counter(), time.process_time()
-            m = next(it, None)
-            if m is None:
-                break
-            frames += fuser.push(m.t, m.sensor, m.joints, m.state)
-            wall.append(time.perf_counter() - w0)
-            cpu.append(time.process_time() - c0)
-            ts.append(m.t)
-        frames += fuser.flush(ts[-1])
-    finally:
-        for k, v in saved.items():
-            setattr(realtime, k, v)
+    fuser = NumpyOnline(header) if use_numpy else realtime.OnlineFuser(header.sensors, header.poses,
+                                                                        header.bone_lengths)
+    it = iter_skeleton_messages(path, header)
+    wall, cpu, frames, ts = [], [], [], []
+    while True:
+        w0, c0 = time.perf_counter(), time.process_time()
+        m = next(it, None)
+        if m is None:
+            break
+        frames += fuser.push(m.t, m.sensor, m.joints, m.state)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+        ts.append(m.t)
+    frames += fuser.flush(ts[-1])
     return np.array(wall), np.array(cpu), frames, ts[-1] - ts[0]
 
 

@@ -31,7 +31,11 @@ from fusekin.align.offsets import OnlineOffsets, offsets_from_dict, offsets_to_d
 from fusekin.errors import FormatError
 from fusekin.fusion.systematic import load_systematic_model
 from fusekin.fusion.systematic_online import OnlineSystematic, online_model
-from fusekin.fusion.ukf import FusionParams, Measurement, Tick, load_params, make_model, step
+from fusekin.fusion.loop import DONE
+from fusekin.fusion.passes import loop_constants, run_compiled
+from fusekin.fusion.smoother import Chunk
+from fusekin.fusion.ukf import (FusionParams, Frame, Measurement, Tick, load_params, make_model,
+                               prepare_measurements, step)
 from fusekin.geometry import RigidTransform
 from fusekin.io.common import LIMITS
 from fusekin.io.mcap import (CALIBRATION_RECORD, SensorStream, iter_skeleton_messages, open_skeleton_mcap,
@@ -94,6 +98,9 @@ class OnlineFuser:
         self.systematic = (None if systematic is None or len(self.sensors) < 2 else
                            OnlineSystematic(self.model.t_cam, 25, systematic))
         self.period = 1.0 / rate_hz
+        self._consts = loop_constants(self.model)
+        self._no_frame = prepare_measurements(np.zeros((0, 25, 3)), np.zeros((0, 25), np.int8), 0, self.model)
+        self._no_chunk = Chunk(0, 1, 25)
         self.state = None
         self.t0 = None          # time of the first output tick (the first usable frame)
         self.k = 0              # index of the next tick
@@ -105,16 +112,14 @@ class OnlineFuser:
     def _next_tick(self) -> float:
         return self.t0 + self.k * self.period
 
-    def _tick(self) -> SkeletonFrame:
-        tau = self._next_tick()
-        self.state, _ = step(self.state, Tick(tau), self.model)
-        PX = self.state.PX
-        cov = PX[:, :3, :3].copy()
-        out = SkeletonFrame(tau, PX[:, :3, -1].copy(), np.sqrt(np.trace(cov, axis1=-2, axis2=-1) / 3.0), cov,
-                            0 if self.updated else FLAG_PREDICTED)
-        self.updated = False
-        self.k += 1
-        return out
+    def _due(self, t: float, inclusive: bool = False) -> list[float]:
+        """The output ticks due before ``t`` (or at it, with ``inclusive``), in order."""
+        taus = []
+        if self.t0 is not None:
+            while self._next_tick() < t or (inclusive and self._next_tick() <= t + 1e-12):
+                taus.append(self._next_tick())
+                self.k += 1
+        return taus
 
     def push(self, t: float, sensor: str, joints, state) -> list[SkeletonFrame]:
         """Apply one frame; returns the outputs whose time it passed (before applying it).
@@ -131,26 +136,68 @@ class OnlineFuser:
         """
         s = self.index[sensor]
         joints = np.asarray(joints, float)
+        state = np.asarray(state)
         if sensor in self.correct:
-            state = np.asarray(state)
             joints = self.correct[sensor].apply(joints, mask_untracked(joints, state))
         if self.systematic is not None and self.state is not None:
-            joints = self._without_systematic(float(t), s, joints, np.asarray(state))
-        out = []
-        if self.t0 is not None:
-            while self._next_tick() < t:
-                out.append(self._tick())
-        before = self.state
-        self.state, info = step(self.state, Measurement(float(t), s, joints, np.asarray(state)), self.model)
+            joints = self._without_systematic(float(t), s, joints, state)
+        taus = self._due(t)
+        frame = prepare_measurements(joints[None], state[None], s, self.model)
         self.frames[s] += 1
-        if before is None and self.state is not None:
-            self.t0, self.k = float(self.state.t), 0
-            self.updated = True
-        elif before is not None:
-            self.updated |= bool(info.accepted.any())
-            self.gated[s] += info.gated
-            self.late += int(info.late)
+        if self.state is None:
+            z_pad = np.zeros((25, 3, self.model.n + 1))
+            z_pad[..., -1] = frame[0][0]
+            self.state, _ = step(None, Measurement(float(t), s, joints, state,
+                                                   Frame(z_pad, *(a[0] for a in frame[1:]))), self.model)
+            if self.state is not None:
+                self.t0, self.k, self.updated = float(self.state.t), 0, True
+            return []
+        self.late += int(t < self.state.t)
+        out, accepted = self._run(taus, (float(t), s, joints, state, frame))
+        self.updated |= bool(accepted.any())
+        self.gated[s] += frame[3][0] & ~accepted
         return out
+
+    def _run(self, taus: list[float], meas=None):
+        """The ticks ``taus`` and then, if given, the measurement ``meas`` (t, s, joints, state, the
+        frame prepared by :func:`~fusekin.fusion.ukf.prepare_measurements`) through the compiled event
+        loop (:func:`fusekin.fusion.passes.run_compiled`), the events it hands back through
+        :func:`~fusekin.fusion.ukf.step`. Returns the outputs and the measurement's accepted joints."""
+        n = len(taus)
+        kind = np.ones(n + (meas is not None), np.int8)
+        times = np.array(taus + ([meas[0]] if meas else []), float)
+        arg = np.arange(len(kind), dtype=np.int64)
+        src = np.zeros(len(kind), np.int64)
+        if meas is not None:
+            kind[-1], arg[-1], src[-1] = 0, 0, meas[1]
+        frames = meas[4] if meas is not None else self._no_frame
+        pos, cov = np.empty((n, 25, 3)), np.empty((n, 25, 3, 3))
+        acc, occ = np.zeros((1, 25), bool), np.zeros((1, 25), bool)
+        i, state = 0, self.state
+        while i < len(kind):
+            if state.reacq is None:
+                state, i, reason, _ = run_compiled(state, self._consts, kind, src, arg, times, i, frames, True, acc,
+                                                   occ, False, self._no_chunk, n, pos, cov)
+                if reason == DONE:
+                    break
+            if kind[i] == 1:
+                state, _ = step(state, Tick(taus[i]), self.model)
+                pos[i], cov[i] = state.PX[:, :3, -1], state.PX[:, :3, :3]
+            else:
+                z_pad = np.zeros((25, 3, self.model.n + 1))
+                z_pad[..., -1] = frames[0][0]
+                state, info = step(state, Measurement(meas[0], meas[1], meas[2], meas[3],
+                                                      Frame(z_pad, *(a[0] for a in frames[1:]))), self.model)
+                acc[0] = info.accepted
+            i += 1
+        self.state = state
+        out = []
+        for k, tau in enumerate(taus):
+            c = cov[k]
+            out.append(SkeletonFrame(tau, pos[k], np.sqrt(np.trace(c, axis1=-2, axis2=-1) / 3.0), c,
+                                     0 if self.updated else FLAG_PREDICTED))
+            self.updated = False
+        return out, acc[0]
 
     def _without_systematic(self, t: float, s: int, joints: np.ndarray, state: np.ndarray) -> np.ndarray:
         """This frame with the sensor's current systematic-error estimate removed, after letting the frame
@@ -165,11 +212,8 @@ class OnlineFuser:
 
     def flush(self, t_end: float) -> list[SkeletonFrame]:
         """The outputs due up to and including ``t_end`` (the end of the stream)."""
-        out = []
-        if self.t0 is not None:
-            while self._next_tick() <= t_end + 1e-12:
-                out.append(self._tick())
-        return out
+        taus = self._due(t_end, inclusive=True)
+        return self._run(taus)[0] if taus else []
 
 
 @dataclass

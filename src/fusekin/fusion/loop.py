@@ -46,6 +46,37 @@ def _visibility(PX, eyes, capsule_bones, radii, exclude, margin):
 
 
 @njit(**_JIT)
+def _frame(PX, dt, zp, Z, R, RH, hidden, use_hidden, tracked, usable, gate, q, fconst, reacq_on, record, acc, occ):
+    """One frame through :func:`fusekin.fusion.kernels.measure`: the posterior and 0, or 1 where a joint
+    was lost; ``PX`` and 2 where :func:`fusekin.fusion.ukf.step` must take the frame (re-acquisition)."""
+    r = PX.shape[1]
+    for j in range(PX.shape[0]):
+        for a in range(3):
+            zp[j, a, r] = Z[j, a]
+    new, flags, d2, status = _k.measure(PX, dt, q, zp, R, RH, hidden, use_hidden, tracked, usable, gate,
+                                        fconst[0], fconst[1], 1 if reacq_on else 0)
+    if status & 2 == 0:
+        return PX, 2
+    if record:
+        for j in range(PX.shape[0]):
+            acc[j] = flags[0, j]
+            occ[j] = flags[1, j]
+    return new, status & 1
+
+
+@njit(**_JIT)
+def _output(PX, pos, cov):
+    """The filtered position and its covariance (the current state of ``PX``) into ``pos``, ``cov``."""
+    r = PX.shape[1]
+    o = r - 6
+    for j in range(PX.shape[0]):
+        for a in range(3):
+            pos[j, a] = PX[j, o + a, r]
+            for b in range(3):
+                cov[j, a, b] = PX[j, o + a, o + b]
+
+
+@njit(**_JIT)
 def run(PX, t, con_t, vis_t, occ, hidden, seen,
         kind, src, arg, times, lo, hi,
         Z, R, RH, usable, tracked, gate,
@@ -54,81 +85,52 @@ def run(PX, t, con_t, vis_t, occ, hidden, seen,
         eyes, capsule_bones, radii, exclude,
         record, acc_rec, occ_rec,
         smooth, Gt, D, m, xe, n_rec, last_k, out_pos, out_cov):
-    """Events ``lo .. hi - 1`` through the filter.
+    """Events ``lo .. hi - 1`` through the filter (the arguments: :func:`fusekin.fusion.passes.run_compiled`).
 
-    Parameters
-    ----------
-    PX, t, con_t, vis_t : the :class:`fusekin.fusion.ukf.FilterState` fields (moments, s, s, s)
-    occ : ndarray of bool, shape (S, J)
-        Its ``occluded``; ``hidden`` (S,) bool and ``seen`` (S,) float its tuples as arrays. ``occ``,
-        ``hidden`` and ``seen`` are updated in place (pass copies).
-    kind, src, arg, times : ndarray, shape (E,)
-        Per event: 0 frame / 1 output; the sensor; the frame's row in the frame arrays, or the output
-        index; its time, s (reference clock).
-    Z, R, RH, usable, tracked, gate : ndarray, (F, J, 3), (F, J, 3, 3), (F, J, 3, 3), (F, J) x 3
-        The frames prepared by :func:`fusekin.fusion.ukf.prepare_frames` (``Z`` the lab-space
-        measurement, the last column of its ``z_pad``).
-    q, fconst, use_occlusion, reacq_on, vis_on, bones_model, pairs, lengths, gram, wm, wc, idx_bones,
-    idx_plain, eyes, capsule_bones, radii, exclude : the :class:`fusekin.fusion.ukf.FilterModel`'s
-        constants (:func:`fusekin.fusion.engine` builds them; ``fconst`` in the order of
-        :data:`FCONST`).
-    record, acc_rec, occ_rec : bool, ndarray of bool (F, J) x 2
-        Where to write each frame's accepted and occluded joints (with ``record``).
-    smooth, Gt, D, m, xe, n_rec, last_k : the smoother's record (:class:`fusekin.fusion.smoother.Chunk`
-        arrays and fill), written at each output; ``last_k`` the last output index.
-    out_pos, out_cov : ndarray (K, J, 3), (K, J, 3, 3)
-        The filtered outputs, written without ``smooth``.
+    ``PX, t, con_t, vis_t, occ, hidden, seen``: the :class:`fusekin.fusion.ukf.FilterState` (its tuples
+    as arrays; ``occ``, ``hidden``, ``seen`` updated in place). Per event (E,): ``kind`` (0 frame, 1
+    output), ``src`` (sensor), ``arg`` (the frame's row in ``Z .. gate``, :func:`~fusekin.fusion.ukf.
+    prepare_measurements`' arrays, or the output index), ``times`` (s). The model's constants
+    (:func:`fusekin.fusion.passes.loop_constants`; ``fconst`` in the order of :data:`FCONST`). Each
+    frame's accepted and occluded joints into ``acc_rec``, ``occ_rec`` (with ``record``); the smoother's
+    record (``Gt, D, m, xe`` filled to ``n_rec``, :class:`~fusekin.fusion.smoother.Chunk`) with
+    ``smooth``, else the filtered outputs into ``out_pos``, ``out_cov``.
 
-    Returns
-    -------
-    PX, t, con_t, vis_t, occ, e, reason, n_rec
-        The state after the events run; ``e`` the next event to run; ``reason`` :data:`DONE`,
-        :data:`PYTHON` (event ``e`` needs :func:`fusekin.fusion.ukf.step`) or :data:`CHUNK_FULL`.
+    Returns ``PX, t, con_t, vis_t, occ, e, reason, n_rec``: the state after the events run, the next
+    event ``e`` and why it stopped (:data:`DONE`, :data:`PYTHON`: event ``e`` needs
+    :func:`fusekin.fusion.ukf.step`, :data:`CHUNK_FULL`).
     """
-    lost_var3, scale2, absent_s = fconst[0], fconst[1], fconst[2]
-    bone_var, floor, bone_c = fconst[3], fconst[4], fconst[5]
-    con_period, occ_period, margin = fconst[6], fconst[7], fconst[8]
     J, r = PX.shape[0], PX.shape[1]
-    o = r - 6
     zp = np.zeros((J, 3, r + 1))
-    stop = 1 if reacq_on else 0
     for e in range(lo, hi):
         te = times[e]
         dt = te - t
         tn = te if dt > 0 else t
         if kind[e] == 0:
             f, s = arg[e], src[e]
-            if reacq_on and not tn - seen[s] <= absent_s:      # a sensor's first frame, or its return
+            if reacq_on and not tn - seen[s] <= fconst[2]:     # a sensor's first frame, or its return
                 return PX, t, con_t, vis_t, occ, e, PYTHON, n_rec
-            for j in range(J):
-                for a in range(3):
-                    zp[j, a, r] = Z[f, j, a]
-            new, flags, d2, status = _k.measure(PX, dt, q, zp, R[f], RH[f], occ[s],
-                                                use_occlusion and hidden[s], tracked[f], usable[f], gate[f],
-                                                lost_var3, scale2, stop)
-            if status & 2 == 0:                                 # a lost joint: re-acquisition
+            new, code = _frame(PX, dt, zp, Z[f], R[f], RH[f], occ[s], use_occlusion and hidden[s], tracked[f],
+                               usable[f], gate[f], q, fconst, reacq_on, record, acc_rec[f], occ_rec[f])
+            if code == 2:                                       # a lost joint: re-acquisition
                 return PX, t, con_t, vis_t, occ, e, PYTHON, n_rec
-            if status & 1:
+            if code == 1:
                 vis_t = -np.inf
             if reacq_on:
                 seen[s] = tn
             PX, t = new, tn
-            if record:
-                for j in range(J):
-                    acc_rec[f, j] = flags[0, j]
-                    occ_rec[f, j] = flags[1, j]
             continue
         k = arg[e]
         if smooth and n_rec >= Gt.shape[0]:                     # the record is full: never overwrite it
             return PX, t, con_t, vis_t, occ, e, PYTHON, n_rec
-        b_on = bones_model and tn - con_t >= con_period
+        b_on = bones_model and tn - con_t >= fconst[6]
         if b_on:
             con_t = tn
-        prior, PX = _k.tick(PX, dt, q, b_on, pairs, lengths, bone_var, floor, gram, wm, wc, bone_c,
+        prior, PX = _k.tick(PX, dt, q, b_on, pairs, lengths, fconst[3], fconst[4], gram, wm, wc, fconst[5],
                             idx_bones if b_on else idx_plain)
         t = tn
-        if vis_on and tn - vis_t >= occ_period:
-            occ = _visibility(PX, eyes, capsule_bones, radii, exclude, margin)
+        if vis_on and tn - vis_t >= fconst[7]:
+            occ = _visibility(PX, eyes, capsule_bones, radii, exclude, fconst[8])
             vis_t = tn
             for s in range(occ.shape[0]):
                 hidden[s] = occ[s].any()
@@ -138,9 +140,5 @@ def run(PX, t, con_t, vis_t, occ, hidden, seen,
             if n_rec == Gt.shape[0] and k < last_k:
                 return PX, t, con_t, vis_t, occ, e + 1, CHUNK_FULL, n_rec
         else:
-            for j in range(J):
-                for a in range(3):
-                    out_pos[k, j, a] = PX[j, o + a, r]
-                    for b in range(3):
-                        out_cov[k, j, a, b] = PX[j, o + a, o + b]
+            _output(PX, out_pos[k], out_cov[k])
     return PX, t, con_t, vis_t, occ, hi, DONE, n_rec

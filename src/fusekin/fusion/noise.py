@@ -9,9 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.stats import chi2
 
 from fusekin.errors import FormatError
+from fusekin.fusion.kernels import _JIT
 from fusekin.models import kinect_model, load_model, models_dir
 from fusekin.recording import INFERRED, TRACKED
 
@@ -139,24 +141,73 @@ def measurement_variance(z_cam, state, occluded, model: NoiseModel):
     """
     z = np.asarray(z_cam, dtype=float)
     state = np.asarray(state)
-    depth = z[..., 2]
-    usable = (state >= INFERRED) & np.isfinite(z[..., 0]) & np.isfinite(z[..., 1]) & np.isfinite(depth)
-    usable &= depth > 0
-    # an absurd coordinate (1e3 m, 1e308) is a corrupted field, not a noisy measurement
-    with np.errstate(invalid="ignore"):
-        usable &= (np.abs(z) <= model.max_range).all(axis=-1)
-    # NaN depths give NaN here and are replaced below: no branch needed for them.
-    ratio = np.clip(depth, model.min_depth, model.max_range) / model.reference_depth   # the same where usable
-    scale = np.where(state == INFERRED, model.inferred_scale, 1.0)
-    if occluded is not None:
-        scale = np.where(occluded, np.maximum(scale, model.occluded_scale), scale)
-    var = np.empty(z.shape)
-    for k in range(3):              # axis by axis: long contiguous loops for the power
-        sd = model.sd_ref[k] * ratio ** model.exponent[k]
-        sd *= scale
-        var[..., k] = sd * sd
-    var[~usable] = 1.0
+    occ = np.zeros(state.shape, bool) if occluded is None else np.broadcast_to(occluded, state.shape)
+    var, usable = _camera_variance(np.ascontiguousarray(z.reshape(-1, 3)), _flat_state(state),
+                                   np.ascontiguousarray(occ.reshape(-1)), *_constants(model))
+    return var.reshape(z.shape), usable.reshape(state.shape)
+
+
+def _flat_state(state: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(state.reshape(-1), dtype=np.int64)
+
+
+def _constants(model: NoiseModel) -> tuple:
+    return (np.ascontiguousarray(model.sd_ref, dtype=float), np.ascontiguousarray(model.exponent, dtype=float),
+            float(model.reference_depth), float(model.min_depth), float(model.max_range),
+            float(model.inferred_scale), float(model.occluded_scale))
+
+
+@njit(**_JIT)
+def _camera_variance(z, state, occluded, sd_ref, exponent, reference_depth, min_depth, max_range,
+                     inferred_scale, occluded_scale):
+    """:func:`measurement_variance` of N joints (z (N, 3), state (N,), occluded (N,)), compiled: one call
+    per frame or block instead of a few dozen array operations (the real-time path prepares one frame
+    at a time)."""
+    N = z.shape[0]
+    var = np.empty((N, 3))
+    usable = np.empty(N, np.bool_)
+    for i in range(N):
+        d = z[i, 2]
+        ok = state[i] >= INFERRED and np.isfinite(z[i, 0]) and np.isfinite(z[i, 1]) and np.isfinite(d) and d > 0
+        # an absurd coordinate (1e3 m, 1e308) is a corrupted field, not a noisy measurement
+        ok = ok and abs(z[i, 0]) <= max_range and abs(z[i, 1]) <= max_range and abs(d) <= max_range
+        usable[i] = ok
+        if not ok:
+            var[i, 0] = var[i, 1] = var[i, 2] = 1.0
+            continue
+        ratio = min(max(d, min_depth), max_range) / reference_depth
+        scale = inferred_scale if state[i] == INFERRED else 1.0
+        if occluded[i]:
+            scale = max(scale, occluded_scale)
+        for k in range(3):
+            sd = sd_ref[k] * ratio ** exponent[k]
+            sd *= scale
+            var[i, k] = sd * sd
     return var, usable
+
+
+@njit(**_JIT)
+def _lab(z, state, R, t, sd_ref, exponent, reference_depth, min_depth, max_range, inferred_scale,
+         occluded_scale):
+    """:func:`lab_measurements` of N joints, compiled (see :func:`_camera_variance`)."""
+    N = z.shape[0]
+    var, usable = _camera_variance(z, state, np.zeros(N, np.bool_), sd_ref, exponent, reference_depth,
+                                   min_depth, max_range, inferred_scale, occluded_scale)
+    z_lab = np.empty((N, 3))
+    cov = np.empty((N, 3, 3))
+    tracked = np.empty(N, np.bool_)
+    for n in range(N):
+        u = usable[n]
+        z0, z1, z2 = (z[n, 0], z[n, 1], z[n, 2]) if u else (0.0, 0.0, 0.0)
+        v0, v1, v2 = var[n, 0], var[n, 1], var[n, 2]
+        for i in range(3):
+            z_lab[n, i] = z0 * R[i, 0] + z1 * R[i, 1] + z2 * R[i, 2] + t[i]
+            for j in range(i + 1):
+                c = v0 * (R[i, 0] * R[j, 0]) + v1 * (R[i, 1] * R[j, 1]) + v2 * (R[i, 2] * R[j, 2])
+                cov[n, i, j] = c
+                cov[n, j, i] = c
+        tracked[n] = state[n] == TRACKED
+    return z_lab, cov, usable, tracked
 
 
 def lab_measurements(z_cam, state, R_cam, t_cam, model: NoiseModel):
@@ -192,26 +243,15 @@ def lab_measurements(z_cam, state, R_cam, t_cam, model: NoiseModel):
 
     Notes
     -----
-    Elementwise operations only (no matrix products, whose rounding can depend on the batch size), so
-    that one frame gives the same bits alone as inside a block of frames: the offline fuser prepares a
-    block at a time, an online fuser one frame at a time, and both must agree to the bit.
+    Joint by joint (no matrix products, whose rounding can depend on the batch size), so that one frame
+    gives the same bits alone as inside a block of frames: the offline fuser prepares a segment at a
+    time, an online fuser one frame at a time, and both must agree to the bit. Compiled (numba, the
+    conventions of :mod:`.kernels`): as numpy, one frame cost a few dozen array calls.
     """
     z = np.asarray(z_cam, dtype=float)
     state = np.asarray(state)
-    var, usable = measurement_variance(z, state, None, model)
-    z = np.where(usable[..., None], z, 0.0)
-    R = np.asarray(R_cam, dtype=float)
-    t = np.asarray(t_cam, dtype=float)
-    # Entry by entry over all frames and joints (contiguous loops): p_i = sum_k R[i, k] z_k + t_i and
-    # cov_ab = sum_k var_k R[a, k] R[b, k].
-    zk = [z[..., k] for k in range(3)]
-    vk = [var[..., k] for k in range(3)]
-    z_lab = np.empty(z.shape)
-    cov = np.empty(z.shape + (3,))
-    for i in range(3):
-        z_lab[..., i] = zk[0] * R[i, 0] + zk[1] * R[i, 1] + zk[2] * R[i, 2] + t[i]
-        for j in range(i + 1):
-            c = vk[0] * (R[i, 0] * R[j, 0]) + vk[1] * (R[i, 1] * R[j, 1]) + vk[2] * (R[i, 2] * R[j, 2])
-            cov[..., i, j] = c
-            cov[..., j, i] = c
-    return z_lab, cov, usable, state == TRACKED
+    z_lab, cov, usable, tracked = _lab(np.ascontiguousarray(z.reshape(-1, 3)), _flat_state(state),
+                                       np.ascontiguousarray(R_cam, dtype=float),
+                                       np.ascontiguousarray(t_cam, dtype=float).reshape(3), *_constants(model))
+    return (z_lab.reshape(z.shape), cov.reshape(z.shape + (3,)), usable.reshape(state.shape),
+            tracked.reshape(state.shape))

@@ -53,7 +53,7 @@ class _Segment(NamedTuple):
     rows: np.ndarray        # (F,) each frame's row in its stream
 
 
-def _constants(model: FilterModel) -> tuple:
+def loop_constants(model: FilterModel) -> tuple:
     """The model's constants in the order :func:`fusekin.fusion.loop.run` takes them (after the frames)."""
     nm, mm, bt = model.params.noise, model.params.motion, model.bone_terms
     fconst = np.array([model.lost_var3, nm.occluded_scale ** 2, mm.sensor_absent_s, mm.bone_length_sd ** 2,
@@ -77,7 +77,7 @@ class Runner:
         self.ev, self.streams, self.model, self.t_out, self.smooth = ev, streams, model, t_out, smooth
         J, K = streams[0].joints.shape[1], len(t_out)
         self.J, self.K = J, K
-        self.consts = _constants(model)
+        self.consts = loop_constants(model)
         self.counts = np.zeros((len(streams), 4, J), np.int64)      # updates, usable, occluded, inferred
         self.any_update = [np.zeros(len(o), bool) for o in ev.order]
         self.out_pos = np.zeros((K, J, 3))
@@ -157,16 +157,9 @@ class Runner:
     def _compiled(self, seg: _Segment, i: int, state: FilterState, record: bool, acc, occ):
         ev, a, b = self.ev, seg.lo, seg.hi
         ch = self.chunk if self.smooth else self._blank
-        S = len(self.streams)
-        hidden = np.array(state.hidden if len(state.hidden) == S else (False,) * S, dtype=bool)
-        seen = np.array(state.seen if len(state.seen) == S else (-np.inf,) * S, dtype=float)
-        PX, t, con_t, vis_t, occluded, e, reason, n_rec = _loop.run(
-            state.PX, state.t, state.con_t, state.vis_t, state.occluded.copy(), hidden, seen,
-            ev.kind[a:b], ev.src[a:b], seg.arg, ev.times[a:b], i, b - a, *seg.frames, *self.consts,
-            record, acc, occ, self.smooth, ch.Gt, ch.D, ch.m, ch.xe, ch.n, self.K - 1, self.out_pos, self.out_cov)
-        ch.n = n_rec
-        state = FilterState(t, PX, occluded, vis_t, tuple(hidden.tolist()), con_t, None, None,
-                            tuple(seen.tolist()) if self.consts[3] else state.seen)
+        state, e, reason, ch.n = run_compiled(state, self.consts, ev.kind[a:b], ev.src[a:b], seg.arg, ev.times[a:b],
+                                              i, seg.frames, record, acc, occ, self.smooth, ch, self.K - 1,
+                                              self.out_pos, self.out_cov)
         return state, e, reason
 
     def _python_event(self, seg: _Segment, i: int, state, record: bool, acc, occ):
@@ -225,6 +218,24 @@ class Runner:
             self.counts[s] += [a.sum(axis=0), usable[mine].sum(axis=0), occ[mine].sum(axis=0),
                                (a & (st.state[seg.rows[mine]] == 1)).sum(axis=0)]
             self.any_update[s][ev.pos[fe[mine]]] = a.any(axis=1)
+
+
+def run_compiled(state: FilterState, consts: tuple, kind, src, arg, times, i: int, frames: tuple, record: bool,
+                 acc, occ, smooth: bool, chunk: _sm.Chunk, last_k: int, out_pos, out_cov):
+    """Events ``i ..`` of the event arrays through :func:`fusekin.fusion.loop.run` from ``state`` (which
+    must have no unconfirmed joint: ``state.reacq is None``), its ``consts`` from :func:`loop_constants`
+    and ``frames`` as :func:`fusekin.fusion.ukf.prepare_measurements` returns them; returns the new
+    state, the next event, the reason the loop stopped and the smoother record's fill."""
+    S = state.occluded.shape[0]
+    hidden = np.array(state.hidden if len(state.hidden) == S else (False,) * S, dtype=bool)
+    seen = np.array(state.seen if len(state.seen) == S else (-np.inf,) * S, dtype=float)
+    PX, t, con_t, vis_t, occluded, e, reason, n_rec = _loop.run(
+        state.PX, state.t, state.con_t, state.vis_t, state.occluded.copy(), hidden, seen, kind, src, arg, times,
+        i, len(kind), *frames, *consts, record, acc, occ, smooth, chunk.Gt, chunk.D, chunk.m, chunk.xe, chunk.n,
+        last_k, out_pos, out_cov)
+    # the loop updates the sensors' last-seen times only where the re-acquisition bookkeeping uses them
+    seen = tuple(seen.tolist()) if consts[3] else state.seen
+    return FilterState(t, PX, occluded, vis_t, tuple(hidden.tolist()), con_t, None, None, seen), e, reason, n_rec
 
 
 def _interleave(parts: list, F: int, tail: tuple, dtype) -> np.ndarray:
