@@ -103,3 +103,28 @@ def test_the_segment_length_changes_no_bit(segment, monkeypatch):
     np.testing.assert_array_equal(fs.cov, ref.cov)
     for key in ("updates", "gated", "occluded", "inferred", "frames"):
         np.testing.assert_array_equal(fs.info[key], ref.info[key])
+
+
+def test_every_cached_kernel_is_stamped_by_all_kernel_sources(tmp_path):
+    """numba keys a cached function on its own file; the loop compiles the kernels of other files into
+    itself, so every cached function here is stamped by all of them (fusekin.fusion.jit_cache)."""
+    import pathlib
+
+    from fusekin.fusion import jit_cache, kernels, noise, smoother
+    from fusekin.fusion import loop as loop_mod
+
+    here = pathlib.Path(jit_cache.__file__).parent
+    cached = {p.name for p in here.glob("*.py") if "_JIT)" in p.read_text() or "cache=True" in p.read_text()}
+    cached.discard("jit_cache.py")
+    assert cached == set(jit_cache.KERNEL_SOURCES)
+    for fn in (loop_mod.run, kernels.measure, smoother.node_terms, noise._lab):
+        assert isinstance(fn._cache._impl._locator, jit_cache._AllKernelSources), fn
+    # the stamp changes with a byte of any one of the files
+    files = [tmp_path / f"{i}.py" for i in range(3)]
+    for f in files:
+        f.write_text("x = 1\n")
+    before = jit_cache.sources_stamp(files)
+    files[1].write_text("x = 2\n")
+    assert jit_cache.sources_stamp(files) != before
+    files[1].write_text("x = 1\n")
+    assert jit_cache.sources_stamp(files) == before

@@ -1,7 +1,8 @@
 """The real-time mode: an online fuser fed one sensor frame at a time, and the replay of MCAP streams.
 
-The online fuser calls the very function the offline fuser loops over
-(:func:`fusekin.fusion.ukf.step`), with the filter alone (no smoother: an online estimate cannot wait
+The online fuser runs each frame (and the output ticks it passes) through the same compiled event
+loop as the offline fuser (:func:`fusekin.fusion.passes.run_compiled`, the rare events it hands back
+through :func:`fusekin.fusion.ukf.step`), with the filter alone (no smoother: an online estimate cannot wait
 for the future), so a replay reproduces the offline *filtered* skeleton
 (``fuse_streams(..., smooth=False)``) on the same output times. Output ticks run at ``rate_hz`` from the
 first frame that initialises the filter; a tick at time tau is emitted when the first frame later than

@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from fusekin.fusion import jit_cache  # noqa: F401  (before any cached kernel: their cache's freshness)
+
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 _EPS = 1e-18
 
@@ -84,7 +86,8 @@ def _noise_joint(PX, j, R, R_hidden, hidden, use_hidden, tracked, usable, lost_v
 @njit(**_JIT)
 def _update_joint(PX, j, z_pad, R, gate, out, T, U):
     """Row ``j`` of :func:`update` into ``out[j]`` (a copy of ``PX[j]``, or ``PX`` itself: the position
-    rows are read into T first, and each entry is read before it is written); T, U (3, n + 1) scratch.
+    rows are read into T first, and row i's entries ``k <= i`` and their mirrors are written when rows
+    ``< i`` are done, reading only row i's lower part); T, U (3, n + 1) scratch.
     Returns ``d2``; the joint is accepted when ``d2 <= gate[j]``.
 
     ``S^-1 = adj(S) / det(S)``, the adjugate from the lower triangle of S (cofactor expansion along the
@@ -114,11 +117,16 @@ def _update_joint(PX, j, z_pad, R, gate, out, T, U):
             U0[k] *= f
             U1[k] *= f
             U2[k] *= f
+        # P - Pxz S^-1 Pxz^T is symmetric: its lower triangle, mirrored (half the products, and the
+        # posterior exactly symmetric); then the mean column.
         Y = out[j]
         for i in range(n):
             t0, t1, t2 = T0[i], T1[i], T2[i]
-            for k in range(m):
-                Y[i, k] = X[i, k] - (t0 * U0[k] + t1 * U1[k] + t2 * U2[k])
+            for k in range(i + 1):
+                v = X[i, k] - (t0 * U0[k] + t1 * U1[k] + t2 * U2[k])
+                Y[i, k] = v
+                Y[k, i] = v
+            Y[i, n] = X[i, n] - (t0 * U0[n] + t1 * U1[n] + t2 * U2[n])
     return dj
 
 

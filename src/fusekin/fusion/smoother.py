@@ -164,12 +164,12 @@ def node_terms(prior, Gt, D, m, xe):
                 for c in range(6):
                     s += Pi[a, c] * X[b, 6 + c]                  # (P^-1 C^T)[a, b]
                 Gt[j, a, b] = s
-        for a in range(6):
-            for b in range(6):
+        for a in range(6):                      # D = Pk - C P^-1 C^T is symmetric: its lower triangle
+            for b in range(a + 1):
                 s = 0.0
                 for c in range(6):
                     s += X[a, 6 + c] * Gt[j, c, b]
-                D[j, a, b] = X[a, b] - s
+                D[j, a, b] = D[j, b, a] = X[a, b] - s
             m[j, a] = X[a, 12]
             xe[j, a] = X[6 + a, 12]
 
@@ -202,12 +202,12 @@ def backward_chunk(Gt, D, m, xe, xs, Ps, k0, pos, cov):
                     for c in range(6):
                         s += Ps[j, a, c] * G[c, b]
                     T[a, b] = s
-            for a in range(6):
-                for b in range(6):
+            for a in range(6):                   # D + G P^s G^T is symmetric: its lower triangle
+                for b in range(a + 1):
                     s = 0.0
                     for c in range(6):
                         s += G[c, a] * T[c, b]
-                    Ps[j, a, b] = D[i, j, a, b] + s
+                    Ps[j, a, b] = Ps[j, b, a] = D[i, j, a, b] + s
             for a in range(3):
                 pos[k, j, a] = xs[j, a]
                 for b in range(3):

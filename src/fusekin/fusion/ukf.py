@@ -1,6 +1,8 @@
-"""The fusion filter: its model, its state and :func:`step`, the per-event function that both the
-offline fuser (:func:`fusekin.fusion.engine.fuse_streams`) and the online fuser
-(:class:`fusekin.realtime.OnlineFuser`) call, ``step(state, event, model) -> (state, info)``.
+"""The fusion filter: its model, its state and :func:`step`, the per-event function
+``step(state, event, model) -> (state, info)``. The offline and online fusers run their events through
+the compiled event loop of :mod:`.loop`, which calls the same kernels in the same order (the same bits,
+event by event) and hands the events it does not compile (the re-acquisition bookkeeping of
+:mod:`.reacquire`) to :func:`step`.
 
 State: one ``[p, v]`` (lab m, m/s) per joint and no cross-covariances between joints, kept as a moment
 matrix ``[P | x]`` per joint (:mod:`.moments`), lag-augmented while the offline smoother needs it

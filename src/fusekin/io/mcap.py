@@ -376,7 +376,7 @@ def _decode(path, i, topic, data: bytes) -> tuple[float, np.ndarray, np.ndarray]
     if joints.shape != (N_JOINTS, 3) or state.shape != (N_JOINTS,):
         raise FormatError(path, f"message {i} on {topic}: expected 25 joints of 3 coordinates and 25 states, "
                                 f"got {joints.shape} and {state.shape}")
-    if not np.isin(state, (0, 1, 2)).all() or state.dtype.kind not in "iu":
+    if state.dtype.kind not in "iu" or not ((state >= 0) & (state <= 2)).all():
         raise FormatError(path, f"message {i} on {topic}: TrackingState must be 0, 1 or 2")
     return t_dev, joints, state.astype(np.int8)
 
