@@ -14,8 +14,9 @@ median CPU microseconds per fused (output) frame of
 
 for the comparable model (what filterpy can run: no bone constraints, no visibility) and, at 25 joints,
 the full model (constraints at every output, visibility every 0.1 s). 25 joints go through
-``fuse_streams`` (the offline fuser); 50 joints through the same ``step`` loop and smoother record
-driven here (``fuse_streams`` takes Kinect skeletons of 25 joints), for both implementations alike.
+``fuse_streams`` (the offline fuser); 50 joints through the offline fuser's passes and backward pass
+driven here for the kernels (:func:`loop_fuse`; ``fuse_streams`` takes Kinect skeletons of 25 joints)
+and through the frozen filter's ``step`` loop and smoother record for the numpy baseline.
 Timings are only comparable within one run on one machine; run with OPENBLAS_NUM_THREADS=1 (one
 core, the target; the line printed first says whether it was set).
 """
@@ -40,7 +41,7 @@ from numpy_baseline import ukf as np_ukf  # noqa: E402
 from test_ukf import POSES, bone_lengths, filterpy_reference, look_pose, make_streams  # noqa: E402
 
 from fusekin.fusion import engine as k_engine  # noqa: E402
-from fusekin.fusion import smoother as k_smoother  # noqa: E402
+from fusekin.fusion import passes as k_passes  # noqa: E402
 from fusekin.fusion import ukf as k_ukf  # noqa: E402
 
 ALL_POSES = POSES + (look_pose([-2.5, 1.2, 1.0]), look_pose([-2.5, -1.2, 1.0]))
@@ -100,13 +101,17 @@ def step_fuse(ukf_mod, streams, t_out, params, record):
     return pos
 
 
-def kernel_record(K, J, first):
-    chunk = k_smoother.Chunk(first, K - 1 - first, J)
-
-    def finish(state, pos, cov):
-        xs, Ps = k_smoother.start_backward(state.lag, K - 1, pos, cov)
-        chunk.backward(xs, Ps, pos, cov)
-    return chunk.add, finish
+def loop_fuse(streams, t_out, params):
+    """Filter + smoother of any number of joints (the comparable model) through the offline fuser's own
+    passes (``fusekin.fusion.passes.Runner``: the compiled event loop) and backward pass, as
+    ``fuse_streams`` runs them for 25 joints (which takes Kinect skeletons only)."""
+    J = streams[0][2].shape[1]
+    model = widened(k_ukf, k_ukf.make_model([s[4] for s in streams], None, params, track_lag=True), J)
+    ss = [k_engine.Stream(n, np.asarray(t, float), z, st.astype(np.int8), pose) for n, t, z, st, pose in streams]
+    run = k_passes.Runner(k_engine._merge_streams(ss, t_out), ss, model, t_out, smooth=True)
+    state = run.forward()
+    k_engine._complete_outputs(run, state, t_out, model, True, np.zeros(len(t_out), np.uint8))
+    return run.out_pos
 
 
 def numpy_record(K, J, first):
@@ -132,7 +137,7 @@ def row(S, J, name, params, lengths, dur, dur_fp, reps):
         kern = lambda: k_engine.fuse_streams(streams, t, lengths, params, smooth=True)        # noqa: E731
         base = lambda: np_engine.fuse_streams(streams, t, lengths, params, smooth=True)       # noqa: E731
     else:
-        kern = lambda: step_fuse(k_ukf, streams, t, params, kernel_record)                    # noqa: E731
+        kern = lambda: loop_fuse(streams, t, params)                                         # noqa: E731
         base = lambda: step_fuse(np_ukf, streams, t, params, numpy_record)                    # noqa: E731
     a, b = kern(), base()
     diff = float(np.abs((a.joints - b.joints) if J == 25 else (a - b)).max())
