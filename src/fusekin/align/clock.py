@@ -15,11 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import fft as sfft
 
 from fusekin.errors import AlignmentError
 from fusekin.models import settings
-from fusekin.preprocess import fill_linear, resample_cubic
+from fusekin.align.xcorr import ncc_all_lags, on_grid, peak_of
+from fusekin.preprocess import fill_linear
 
 @dataclass(frozen=True)
 class LagEstimate:
@@ -111,41 +111,49 @@ def _median_rate(t: np.ndarray) -> float:
     return 1.0 / dt
 
 
-def _on_grid(t, x, fs):
-    """Cubic-spline resampling onto a uniform grid starting at t[0]; standardised (zero mean, unit SD)."""
-    n = int(np.floor((t[-1] - t[0]) * fs + 1e-9)) + 1
-    g = resample_cubic(t, x, t[0] + np.arange(n) / fs)
-    sd = np.nanstd(g)
-    if not np.isfinite(sd) or sd == 0:
-        raise AlignmentError("signal is constant or empty: no structure to align")
-    # standardising first keeps the running sums below well conditioned
-    return (g - np.nanmean(g)) / sd
+#: Bytes of FFT work arrays per block of rows in :func:`_estimate_lags` (a long trial's rows are
+#: correlated a few at a time, so that memory does not grow with the number of points times the length).
+_BLOCK_BYTES = 16 * 2**20
 
 
-def _ncc_all_lags(a: np.ndarray, b: np.ndarray):
-    """Pearson r between a[k] and b[k + m] over their overlap, for every m, NaN-aware, by FFT.
+def _estimate_lags(t_a, A, t_b, B, max_lag_s: float, fs: float | None, center_s: float | None, refine: bool,
+                   min_overlap_s: float | None) -> list:
+    """:func:`estimate_lag` of every row pair ``A[p]`` (device, on ``t_a``) and ``B[p]`` (reference, on
+    ``t_b``) at once: one spline per shared validity mask, the FFTs of a block of rows together.
 
-    Returns (m, r, n): m from -(len(a) - 1) to len(b) - 1, r (NaN where undefined), overlap counts.
+    Returns a list (P,) of :class:`LagEstimate`, or for a row that gives none the AlignmentError that
+    :func:`estimate_lag` would raise for it.
     """
-    wa, wb = np.isfinite(a), np.isfinite(b)
-    a0, b0 = np.where(wa, a, 0.0), np.where(wb, b, 0.0)
-    L = sfft.next_fast_len(a.size + b.size - 1, real=True)
-    # correlation sum_k u[k] v[k+m] = convolution of v with reversed u
-    FA = sfft.rfft(np.stack([wa, a0, a0 * a0])[:, ::-1].astype(float), L, axis=1)
-    FB = sfft.rfft(np.stack([wb, b0, b0 * b0]).astype(float), L, axis=1)
-    pairs = ((0, 0), (1, 0), (0, 1), (1, 1), (2, 0), (0, 2))
-    prods = np.stack([FA[i] * FB[j] for i, j in pairs])
-    c = sfft.irfft(prods, L, axis=1)[:, : a.size + b.size - 1]
-    n, sa, sb, sab, saa, sbb = c
-    n = np.rint(n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cov = sab - sa * sb / n
-        va = saa - sa * sa / n
-        vb = sbb - sb * sb / n
-        r = cov / np.sqrt(va * vb)
-    r[(n < 3) | ~(va > 0) | ~(vb > 0)] = np.nan
-    m = np.arange(-(a.size - 1), b.size)
-    return m, np.clip(r, -1.0, 1.0), n.astype(int)
+    for name, t, x in (("a", t_a, A), ("b", t_b, B)):
+        if t.ndim != 1 or x.ndim != 2 or x.shape[1:] != t.shape or t.size < 4:
+            raise ValueError(f"t_{name} and {name} must be 1-D of equal length (>= 4 samples)")
+    if fs is None:
+        fs = max(_median_rate(t_a), _median_rate(t_b))
+    ga, bad_a = on_grid(t_a, A, fs)
+    gb, bad_b = on_grid(t_b, B, fs)
+    base = t_b[0] - t_a[0]                      # lag of grid shift m = 0
+    center_s = base if center_s is None else center_s
+    block = max(1, int(_BLOCK_BYTES // (96 * (ga.shape[1] + gb.shape[1]))))
+    out = []
+    for p0 in range(0, ga.shape[0], block):
+        m, r, n = ncc_all_lags(ga[p0:p0 + block], gb[p0:p0 + block])
+        lag_grid = base + m / fs
+        for i in range(r.shape[0]):
+            p = p0 + i
+            if bad_a[p] or bad_b[p]:
+                out.append(AlignmentError("signal is constant or empty: no structure to align"))
+                continue
+            min_overlap = (0.5 * min(np.isfinite(ga[p]).sum(), np.isfinite(gb[p]).sum()) if min_overlap_s is None
+                           else min_overlap_s * fs)
+            try:
+                k, delta, peak, second, conf, at_edge = peak_of(lag_grid, r[i], n[i], center_s, max_lag_s, fs,
+                                                                min_overlap, refine)
+            except AlignmentError as exc:
+                out.append(exc)
+                continue
+            out.append(LagEstimate(float(base + (m[k] + delta) / fs), conf, min(peak, 1.0), second, int(n[i][k]),
+                                   float(fs), bool(at_edge)))
+    return out
 
 
 def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | None = None,
@@ -192,61 +200,10 @@ def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | Non
             raise ValueError(f"t_{name} and {name} must be 1-D of equal length (>= 4 samples)")
     if max_lag_s is None:
         max_lag_s = float(settings()["sync"]["max_lag_s"])
-    if fs is None:
-        fs = max(_median_rate(t_a), _median_rate(t_b))
-    ga, gb = _on_grid(t_a, a, fs), _on_grid(t_b, b, fs)
-    base = t_b[0] - t_a[0]                      # lag of grid shift m = 0
-    if center_s is None:
-        center_s = base
-    m, r, n = _ncc_all_lags(ga, gb)
-    if min_overlap_s is None:
-        min_overlap = 0.5 * min(np.isfinite(ga).sum(), np.isfinite(gb).sum())
-    else:
-        min_overlap = min_overlap_s * fs
-    idx = _lags_in_range(base + m / fs, r, n, center_s, max_lag_s, fs, min_overlap)
-    rr = np.full(r.shape, -np.inf)
-    rr[idx] = r[idx]
-    k = int(idx[np.argmax(r[idx])])
-    at_edge = not (0 < k < r.size - 1 and np.isfinite(rr[k - 1]) and np.isfinite(rr[k + 1]))
-    peak, delta = _refined_peak(rr, k) if refine and not at_edge else (float(r[k]), 0.0)
-    second = _second_peak(rr, r, idx, k)
-    conf = 0.0 if at_edge else float(np.clip(peak - max(0.0 if np.isnan(second) else second, 0.0), 0, 1))
-    return LagEstimate(float(base + (m[k] + delta) / fs), conf, min(peak, 1.0), second, int(n[k]),
-                       float(fs), bool(at_edge))
-
-
-def _lags_in_range(lag, r, n, center_s, max_lag_s, fs, min_overlap) -> np.ndarray:
-    """Indices of the grid lags (s) within ``center_s +- max_lag_s`` that overlap enough and have a
-    correlation; raises AlignmentError when there is none."""
-    in_range = (np.abs(lag - center_s) <= max_lag_s + 0.5 / fs) & (n >= min_overlap) & np.isfinite(r)
-    idx = np.nonzero(in_range)[0]
-    if idx.size == 0:
-        raise AlignmentError(f"no lag within {center_s:.3f} +- {max_lag_s} s overlaps the reference "
-                             f"enough ({min_overlap / fs:.2f} s needed)")
-    return idx
-
-
-def _refined_peak(rr: np.ndarray, k: int) -> tuple[float, float]:
-    """The peak correlation and its sub-sample shift (grid steps, in [-0.5, 0.5]) from the parabola
-    through ``rr[k - 1 : k + 2]``; the grid peak itself where the parabola does not open downwards."""
-    y0, y1, y2 = rr[k - 1], rr[k], rr[k + 1]
-    den = y0 - 2 * y1 + y2
-    if den < 0:
-        delta = float(np.clip(0.5 * (y0 - y2) / den, -0.5, 0.5))
-        return float(y1 - 0.25 * (y0 - y2) * delta), delta
-    return float(y1), 0.0
-
-
-def _second_peak(rr: np.ndarray, r: np.ndarray, idx: np.ndarray, k: int) -> float:
-    """The highest correlation in range outside the peak's main lobe (NaN when the lobe fills it)."""
-    # main lobe: from the peak down to the nearest local minimum (or the range's end) on each side
-    fin = np.isfinite(rr)
-    stop_lo = np.nonzero(~fin[:k] | (rr[:k] > rr[1:k + 1]))[0]
-    lo = int(stop_lo[-1]) + 1 if stop_lo.size else 0
-    stop_hi = np.nonzero(~fin[k + 1:] | (rr[k + 1:] > rr[k:-1]))[0]
-    hi = k + int(stop_hi[0]) if stop_hi.size else rr.size - 1
-    outside = idx[(idx < lo) | (idx > hi)]
-    return float(np.max(r[outside])) if outside.size else float("nan")
+    (e,) = _estimate_lags(t_a, a[None], t_b, b[None], max_lag_s, fs, center_s, refine, min_overlap_s)
+    if isinstance(e, AlignmentError):
+        raise e
+    return e
 
 
 def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | None = None,
@@ -298,21 +255,17 @@ def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: floa
         max_lag_s = float(settings()["sync"]["max_lag_s"])
     t_a, t_b, a, b = (np.asarray(v, float) for v in (t_a, t_b, a, b))
     seen, outage = _seen_points(t_a, a, b, min_valid, max_bridge_s)
+    sig_a, sig_b, spread = _projected(a, b, seen, outage)
+    # every point's lag in one pass (one spline, blocks of FFTs): the windows of a long trial call this
+    # thousands of times
+    ests = _estimate_lags(t_a, np.reshape(sig_a, (-1, t_a.size)), t_b, np.reshape(sig_b, (-1, t_b.size)),
+                          max_lag_s, fs, center_s, True, min_overlap_s) if sig_a else []
     lags, w, conf, peak, edge = [], [], [], [], []
-    for p in np.flatnonzero(seen):
-        g = fill_linear(b[:, p])
-        g = g - g.mean(0)
-        _, sv, vt = np.linalg.svd(g, full_matrices=False)
-        d = fill_linear(a[:, p])
-        d[outage] = np.nan                      # the correlation uses the frames that exist
-        d = d - np.nanmean(d, axis=0)
-        try:
-            e = estimate_lag(t_a, d @ vt[0], t_b, g @ vt[0], max_lag_s, fs, center_s,
-                             min_overlap_s=min_overlap_s)
-        except AlignmentError:
+    for e, s in zip(ests, spread):
+        if isinstance(e, AlignmentError):
             continue
         lags.append(e.lag_s)
-        w.append(sv[0] / np.sqrt(g.shape[0]) * max(e.peak_corr, 0.0))
+        w.append(s * max(e.peak_corr, 0.0))
         conf.append(e.confidence)
         peak.append(e.peak_corr)
         edge.append(e.at_edge)
@@ -327,6 +280,23 @@ def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: floa
     e_fs = fs if fs is not None else max(_median_rate(t_a), _median_rate(t_b))
     return LagEstimate(lag, confidence, float(np.sum(w * peak) / w.sum()), float("nan"), int(len(lags)),
                        float(e_fs), bool(np.asarray(edge)[agree].any()))
+
+
+def _projected(a, b, seen, outage):
+    """Per seen point its device and reference trajectories (short gaps bridged, centred) projected on
+    the reference's first principal direction, and the RMS motion along it: lists of (N,), (M,), float."""
+    sig_a, sig_b, spread = [], [], []
+    for p in np.flatnonzero(seen):
+        g = fill_linear(b[:, p])
+        g = g - g.mean(0)
+        _, sv, vt = np.linalg.svd(g, full_matrices=False)
+        d = fill_linear(a[:, p])
+        d[outage] = np.nan                      # the correlation uses the frames that exist
+        d = d - np.nanmean(d, axis=0)
+        sig_a.append(d @ vt[0])
+        sig_b.append(g @ vt[0])
+        spread.append(sv[0] / np.sqrt(g.shape[0]))
+    return sig_a, sig_b, spread
 
 
 def _seen_points(t_a, a, b, min_valid: float, max_bridge_s: float):
