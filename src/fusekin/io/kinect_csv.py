@@ -71,9 +71,8 @@ def read_kinect_csv(path: str | Path) -> KinectRecording:
     lines = read_text(path).splitlines()
     expected = header_columns()
     header = _header_line(lines, path, expected)
-    rows, line_no = data_rows(lines, path, len(expected), _split, start=header + 1, skip=_not_data,
-                              empty="header but no data rows", keep_complete=True)
-    t, joints, state = joint_table(parse_block(rows, line_no, path, expected), path, line_no)
+    data, line_no = _parse_rows(lines, path, expected, header + 1)
+    t, joints, state = joint_table(data, path, line_no)
     reject_rows(~np.isfinite(t), path, line_no, "time_s is not a finite number")
     keep = enforce_increasing_time(t, path, lambda r: line_no[r])
     reject_rows(np.isinf(joints[keep]), path, [line_no[k] for k in keep], "infinite coordinate")
@@ -81,6 +80,33 @@ def read_kinect_csv(path: str | Path) -> KinectRecording:
     joints[bad], state[bad] = np.nan, 0                   # missing: NaN and NotTracked
     return KinectRecording(t=t[keep].copy(), joints=np.ascontiguousarray(joints[keep]),
                            state=state[keep].astype(np.int8), source=str(path), format=FORMAT)
+
+
+def _parse_rows(lines: list[str], path, expected: list[str], start: int) -> tuple[np.ndarray, list[int]]:
+    """The data rows from line index ``start`` parsed into (N, 101) floats, and their 1-based lines.
+
+    A clean file (every data row 101 plain-number fields, none empty) is parsed by numpy's C reader,
+    without a Python string per field (a 10-minute trial has 1.8 million: 1.5 s and 150 MB); anything
+    else takes :func:`~fusekin.io.common.data_rows` and :func:`~fusekin.io.common.parse_block`, which
+    give the same numbers (both parse correctly rounded) and name the line of what is wrong."""
+    body, line_no, width = [], [], len(expected) - 1
+    for i in range(start, len(lines)):
+        ln = lines[i]
+        if _not_data(ln):
+            continue
+        if ln.count(",") != width or not ln.isascii() or "_" in ln:
+            break
+        body.append(ln)
+        line_no.append(i + 1)
+    else:
+        if body:
+            try:
+                return np.loadtxt(body, delimiter=",", comments=None, ndmin=2, dtype=float), line_no
+            except ValueError:                  # an empty or odd field: the row loop names it
+                pass
+    rows, line_no = data_rows(lines, path, len(expected), _split, start=start, skip=_not_data,
+                              empty="header but no data rows", keep_complete=True)
+    return parse_block(rows, line_no, path, expected), line_no
 
 
 def _split(line: str) -> list[str]:
