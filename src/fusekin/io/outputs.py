@@ -8,6 +8,7 @@ import numpy as np
 
 from fusekin.errors import FormatError
 from fusekin.io.common import parse_block, read_text
+from fusekin.io.decimal_text import format_rows
 from fusekin.io.output_paths import atomic_output
 from fusekin.models import kinect_model
 
@@ -19,14 +20,18 @@ def fused_columns() -> list[str]:
     return cols
 
 
-def _write_table(path, header, data, comments=(), precision=6):
+#: Rows formatted and written at a time: the text of a long trial is never held whole.
+CHUNK_ROWS = 2048
+
+
+def _write_table(path, header, n: int, rows_of, comments=(), precision=6):
+    """Write a table of ``n`` rows whose rows ``i:j`` are ``rows_of(i, j)`` (j - i, C), a chunk at a time."""
     with atomic_output(path) as fh:
         for c in comments:
             fh.write(f"# {c}\n")
         fh.write(",".join(header) + "\n")
-        fmt = ",".join([f"%.{precision}f"] * len(header)) + "\n"
-        for row in data:
-            fh.write((fmt % tuple(row)).replace("nan", ""))
+        for i in range(0, n, CHUNK_ROWS):
+            fh.write(format_rows(rows_of(i, min(i + CHUNK_ROWS, n)), precision))
     return Path(path)
 
 
@@ -42,14 +47,17 @@ def write_fused_csv(path, t, joints, sd=None, comments=(), precision: int = 6) -
     sd : ndarray, shape (K, 25), optional
         1-sigma position uncertainty, metres; empty for methods without one.
     """
-    t = np.asarray(t, float)
-    k = t.shape[0]
-    block = np.full((k, 25, 4), np.nan)
-    block[:, :, :3] = joints
-    if sd is not None:
-        block[:, :, 3] = sd
-    return _write_table(path, fused_columns(), np.concatenate([t[:, None], block.reshape(k, -1)], 1),
-                        comments, precision)
+    t, joints = np.asarray(t, float), np.asarray(joints, float)
+    sd = None if sd is None else np.asarray(sd, float)
+
+    def rows_of(i, j):                  # one chunk's table: no copy of the whole session
+        block = np.full((j - i, 25, 4), np.nan)
+        block[:, :, :3] = joints[i:j]
+        if sd is not None:
+            block[:, :, 3] = sd[i:j]
+        return np.concatenate([t[i:j, None], block.reshape(j - i, -1)], 1)
+
+    return _write_table(path, fused_columns(), t.shape[0], rows_of, comments, precision)
 
 
 def write_angles_csv(path, t, angles, columns, comments=(), precision: int = 4) -> Path:
@@ -67,7 +75,8 @@ def write_angles_csv(path, t, angles, columns, comments=(), precision: int = 4) 
     a = np.asarray(angles, float).reshape(t.shape[0], -1)
     if a.shape[1] != len(columns):
         raise ValueError(f"{len(columns)} column names for {a.shape[1]} angle columns")
-    return _write_table(path, ["time_s", *columns], np.concatenate([t[:, None], a], 1), comments, precision)
+    return _write_table(path, ["time_s", *columns], t.shape[0], lambda i, j: np.concatenate([t[i:j, None], a[i:j]], 1),
+                        comments, precision)
 
 
 def read_table(path) -> tuple[list[str], np.ndarray]:
