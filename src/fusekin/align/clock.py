@@ -111,9 +111,10 @@ def _median_rate(t: np.ndarray) -> float:
     return 1.0 / dt
 
 
-#: Bytes of FFT work arrays per block of rows in :func:`_estimate_lags` (a long trial's rows are
-#: correlated a few at a time, so that memory does not grow with the number of points times the length).
-_BLOCK_BYTES = 16 * 2**20
+#: Rows correlated together in :func:`_estimate_lags` are limited so that their FFT products take about
+#: this many bytes (all the work arrays about twice as many): a long trial's points go a few at a time,
+#: so that memory does not grow with the number of points times the trial's length.
+_BLOCK_BYTES = 8 * 2**20
 
 
 def _estimate_lags(t_a, A, t_b, B, max_lag_s: float, fs: float | None, center_s: float | None, refine: bool,

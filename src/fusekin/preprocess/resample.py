@@ -28,6 +28,10 @@ def columns_by_mask(valid: np.ndarray):
         yield valid[:, c0], np.flatnonzero(inverse == g)
 
 
+#: Bytes of spline coefficients built at a time (:func:`_spline_by_mask`).
+SPLINE_BYTES = 4 * 2**20
+
+
 def _spline_by_mask(t, X, valid, t_eval, max_span=np.inf):
     """Cubic splines through the valid samples of each column of X (N, C), evaluated at t_eval (K,).
 
@@ -40,15 +44,20 @@ def _spline_by_mask(t, X, valid, t_eval, max_span=np.inf):
         tv = t[mask]
         if tv.size < 2:
             continue
-        y = CubicSpline(tv, X[mask][:, cols], axis=0)(t_eval)
         j = np.searchsorted(tv, t_eval, side="right")
         inside = (t_eval >= tv[0]) & (t_eval <= tv[-1])
         jj = np.clip(j, 1, tv.size - 1)
         span = tv[jj] - tv[jj - 1]
         on_knot = tv[np.maximum(j - 1, 0)] == t_eval        # t_eval is a valid sample time
         ok = inside & ((span <= max_span * (1 + 1e-9)) | on_knot)
-        y[~ok] = np.nan
-        out[:, cols] = y
+        # a few columns per spline on long records: its coefficients (4 per sample and column) would
+        # otherwise be the alignment's largest array (each column's spline is the same either way)
+        per = max(1, SPLINE_BYTES // (32 * tv.size))
+        for c0 in range(0, cols.size, per):
+            cc = cols[c0:c0 + per]
+            y = CubicSpline(tv, X[np.ix_(mask, cc)], axis=0)(t_eval)
+            y[~ok] = np.nan
+            out[:, cc] = y
     return out
 
 
