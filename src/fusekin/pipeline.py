@@ -191,8 +191,9 @@ def _combine_ukf(alignment, trial, recs, present, t_out, bone_lengths) -> Skelet
     # the filter's sd covers random error; joints the calibration could not correct keep a
     # systematic offset common to the sensors (fusekin.align.offsets.uncalibrated_sd)
     sys_sd = uncalibrated_sd(alignment.offsets[k] for k in present if k in alignment.offsets)
+    fused.cov[...] += sys_sd[:, None, None] ** 2 * np.eye(3)       # in place: no second (K, 25, 3, 3) array
     return Skeleton(fused.t, fused.joints, sd=np.sqrt(fused.sd ** 2 + sys_sd ** 2), flags=fused.flags,
-                    cov=fused.cov + sys_sd[:, None, None] ** 2 * np.eye(3),
+                    cov=fused.cov,
                     info={"sensors": present, **fused.info, "systematic_sd_m": sys_sd})
 
 
@@ -418,8 +419,7 @@ class SessionRun:
         trial = self.trial(trial)
         recs = self.recs(trial)
         t = trial_times(self.session, self.alignment, trial, recs)
-        return combine(method, self.session, self.alignment, trial, recs,
-                       output_grid(t[0], t[-1], FUSED_RATE_HZ),
+        return combine(method, self.session, self.alignment, trial, recs, output_grid(t[0], t[-1], FUSED_RATE_HZ),
                        self.bone_lengths, filter_name)
 
 

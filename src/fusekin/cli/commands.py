@@ -105,6 +105,10 @@ def _each_trial(args, suffix: str, compute, write, ext: str = ".csv") -> int:
         except (FormatError, AlignmentError) as exc:
             print(_trial_error(tr.id, exc), file=sys.stderr)
             failed += 1
+        # written: dropped before the next trial, with the trial's recordings (SessionRun.recs reads
+        # them again if asked), so that --trial all holds one trial's arrays at a time
+        result = None
+        run.data.pop(tr.id, None)
         progress(k + 1, len(trials), failed=failed)
     return EXIT_BAD_INPUT if failed else 0
 
