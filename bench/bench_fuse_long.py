@@ -9,6 +9,13 @@ seams, where the gate may reject a few frames). Runs ``fusekin fuse DIR --trial 
 each in a fresh process (reading, alignment, fusion, writing; the kernels loaded from their cache by a
 first short run) and prints its wall time and peak resident set size (``ru_maxrss`` of the child),
 its CPU time (``ru_utime + ru_stime``), then the cost per extra fused frame and the extra peak memory of the longest against the shortest.
+
+Then, in another fresh process per session, the same command's stages timed one by one (the split):
+reading (``pipeline.read_trials``), clock alignment (``align.session.trial_clocks``: the lags and the
+clock models), pose refinement (``refined_poses``), calibration (the joint-offset calibration,
+``calibrate_offsets``, and the rest of ``SessionRun``: static pose registration, bone lengths, the
+reference's static calibration), fusion (``fusekin.fuse_trial``) and writing (``fusekin.write``), each
+with its cost per extra fused frame. The stage functions are wrapped with timers; nothing else changes.
 """
 from __future__ import annotations
 
@@ -76,9 +83,47 @@ def run_fuse(session: Path, out: Path) -> tuple[float, float, int]:
     return float(wall), float(cpu), int(rss) * 1024
 
 
+SPLIT = """
+import sys, time
+import fusekin
+from fusekin import pipeline
+from fusekin.align import session as als
+from fusekin.io.session import read_session
+T = dict.fromkeys(["read", "clocks", "poses", "offsets", "run", "fusion", "writing"], 0.0)
+def timed(name, f):
+    def g(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return f(*a, **k)
+        finally:
+            T[name] += time.perf_counter() - t0
+    return g
+pipeline.read_trials = timed("read", pipeline.read_trials)
+for name, attr in (("clocks", "trial_clocks"), ("poses", "refined_poses"), ("offsets", "calibrate_offsets")):
+    setattr(als, attr, timed(name, getattr(als, attr)))
+session = read_session(sys.argv[1])
+run = timed("run", pipeline.SessionRun)(session)
+for tr in session.trials:
+    fused = timed("fusion", fusekin.fuse_trial)(run, tr, "ukf")
+    timed("writing", fusekin.write)(fused, sys.argv[2])
+T["calibration"] = T.pop("run") - T["read"] - T["clocks"] - T["poses"]
+print(" ".join(f"{k}={v:.4f}" for k, v in T.items()))
+"""
+STAGES = ("read", "clocks", "poses", "calibration", "fusion", "writing")
+
+
+def split_fuse(session: Path, out: Path) -> dict:
+    """Seconds of each stage of one ``fusekin fuse`` (the module docstring's split), in a fresh process."""
+    r = subprocess.run([sys.executable, "-c", SPLIT, str(session), str(out)], capture_output=True, text=True)
+    if r.returncode:
+        raise SystemExit(f"the split failed on {session}: {r.stderr[-2000:]}")
+    return {k: float(v) for k, v in (kv.split("=") for kv in r.stdout.split())}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, nargs="+", default=[1.0, 10.0])
+    ap.add_argument("--no-split", action="store_true", help="skip the per-stage split (one run less per length)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -90,13 +135,18 @@ def main(argv=None):
             wall, cpu, rss = run_fuse(s, root / f"out_{m:g}")
             fused = root / f"out_{m:g}" / f"{TRIAL}_fused.csv"
             K = sum(1 for ln in open(fused) if ln[:1].isdigit())
-            rows.append((m, K, wall, cpu, rss))
+            split = {} if args.no_split else split_fuse(s, root / f"split_{m:g}.csv")
+            rows.append((m, K, wall, cpu, rss, split))
             print(f"{m:5g} min trial: {K} fused frames, wall {wall:6.1f} s, CPU {cpu:6.1f} s, "
-                  f"peak RSS {rss / 2**20:6.0f} MiB")
-    (m0, k0, w0, c0, r0), (m1, k1, w1, c1, r1) = rows[0], rows[-1]
+                  f"peak RSS {rss / 2**20:6.0f} MiB" + (" | split: " + ", ".join(
+                      f"{k} {split[k]:.2f} s" for k in STAGES) if split else ""))
+    (m0, k0, w0, c0, r0, s0), (m1, k1, w1, c1, r1, s1) = rows[0], rows[-1]
     print(f"{m1:g} min against {m0:g} min, per extra fused frame: {(w1 - w0) / (k1 - k0) * 1e6:.0f} us wall, "
           f"{(c1 - c0) / (k1 - k0) * 1e6:.0f} us CPU (bar <= 300); {(r1 - r0) / 1e6:.0f} MB more peak memory "
           f"(bar <= 60)")
+    if s0 and s1:
+        print("  per extra fused frame, by stage (wall): " + ", ".join(
+            f"{k} {(s1[k] - s0[k]) / (k1 - k0) * 1e6:.0f} us" for k in STAGES))
 
 
 if __name__ == "__main__":

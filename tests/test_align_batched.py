@@ -53,3 +53,19 @@ def test_points_estimate_unchanged_by_block_size(monkeypatch):
     monkeypatch.setattr(clock, "_BLOCK_BYTES", 1)
     assert repr(estimate_lag_points(ta, a, tb, b, max_lag_s=2.0, center_s=0.0)) == repr(whole)
     assert whole.lag_s == pytest.approx(0.25, abs=0.005) and whole.n_overlap == 8
+
+
+def test_gap_bridge_of_many_columns_is_each_column_alone():
+    from fusekin.preprocess import fill_linear
+
+    rng = np.random.default_rng(11)
+    X = rng.normal(size=(50, 9))
+    X[rng.random(X.shape) < 0.3] = np.nan
+    X[:, 4] = np.nan                                            # never seen: zeros
+    X[:3, 0], X[-2:, 0] = np.nan, np.nan                        # ends: held
+    out = fill_linear(X)
+    for c in range(9):
+        assert np.array_equal(out[:, c:c + 1], fill_linear(X[:, c:c + 1]))
+    assert (out[:, 4] == 0).all() and out[0, 0] == out[3, 0] and out[-1, 0] == out[-3, 0]
+    ok = np.flatnonzero(np.isfinite(X[:, 1]))
+    assert np.allclose(out[:, 1], np.interp(np.arange(50), ok, X[ok, 1]), rtol=0, atol=1e-15)

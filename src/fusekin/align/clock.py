@@ -286,13 +286,17 @@ def estimate_lag_points(t_a, a, t_b, b, max_lag_s: float | None = None, fs: floa
 def _projected(a, b, seen, outage):
     """Per seen point its device and reference trajectories (short gaps bridged, centred) projected on
     the reference's first principal direction, and the RMS motion along it: lists of (N,), (M,), float."""
+    idx = np.flatnonzero(seen)
+    n, m, s = a.shape[0], b.shape[0], idx.size
+    # the gaps of every point bridged in one call (column by column, as for each point alone)
+    G = fill_linear(b[:, idx].reshape(m, 3 * s)).reshape(m, s, 3).transpose(1, 0, 2).copy()
+    D = fill_linear(a[:, idx].reshape(n, 3 * s)).reshape(n, s, 3)
+    D[outage] = np.nan                          # the correlation uses the frames that exist
+    D = D.transpose(1, 0, 2).copy()
     sig_a, sig_b, spread = [], [], []
-    for p in np.flatnonzero(seen):
-        g = fill_linear(b[:, p])
+    for g, d in zip(G, D):
         g = g - g.mean(0)
         _, sv, vt = np.linalg.svd(g, full_matrices=False)
-        d = fill_linear(a[:, p])
-        d[outage] = np.nan                      # the correlation uses the frames that exist
         d = d - np.nanmean(d, axis=0)
         sig_a.append(d @ vt[0])
         sig_b.append(g @ vt[0])

@@ -35,17 +35,19 @@ def fill_linear(X: np.ndarray) -> np.ndarray:
     i = np.arange(n)[:, None]
     prev = np.maximum.accumulate(np.where(valid, i, -1), axis=0)
     nxt = np.minimum.accumulate(np.where(valid, i, n)[::-1], axis=0)[::-1]
-    prev_ok, next_ok = prev >= 0, nxt < n
-    prev = np.where(prev_ok, prev, nxt)
-    nxt = np.where(next_ok, nxt, prev)
+    # only the missing samples are interpolated (gathering every sample made this the alignment's
+    # hot spot); the arithmetic is the same for each
+    r, c = np.nonzero(~valid)
+    p, q = prev[r, c], nxt[r, c]
+    p, q = np.where(p >= 0, p, q), np.where(q < n, q, p)
     empty = ~valid.any(axis=0)
-    prev[:, empty] = 0
-    nxt[:, empty] = 0
-    x0 = np.take_along_axis(X, prev, axis=0)
-    x1 = np.take_along_axis(X, nxt, axis=0)
-    span = nxt - prev
-    w = np.where(span > 0, (i - prev) / np.where(span > 0, span, 1), 0.0)
-    out = np.where(valid, X, x0 + w * (x1 - x0))
+    p[empty[c]] = 0
+    q[empty[c]] = 0
+    x0, x1 = X[p, c], X[q, c]
+    span = q - p
+    w = np.where(span > 0, (r - p) / np.where(span > 0, span, 1), 0.0)
+    out = X.copy()
+    out[r, c] = x0 + w * (x1 - x0)
     out[:, empty] = 0.0
     return out
 
