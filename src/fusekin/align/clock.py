@@ -288,20 +288,19 @@ def _projected(a, b, seen, outage):
     the reference's first principal direction, and the RMS motion along it: lists of (N,), (M,), float."""
     idx = np.flatnonzero(seen)
     n, m, s = a.shape[0], b.shape[0], idx.size
+    if s == 0:
+        return [], [], []
     # the gaps of every point bridged in one call (column by column, as for each point alone)
     G = fill_linear(b[:, idx].reshape(m, 3 * s)).reshape(m, s, 3).transpose(1, 0, 2).copy()
     D = fill_linear(a[:, idx].reshape(n, 3 * s)).reshape(n, s, 3)
     D[outage] = np.nan                          # the correlation uses the frames that exist
     D = D.transpose(1, 0, 2).copy()
-    sig_a, sig_b, spread = [], [], []
-    for g, d in zip(G, D):
-        g = g - g.mean(0)
-        _, sv, vt = np.linalg.svd(g, full_matrices=False)
-        d = d - np.nanmean(d, axis=0)
-        sig_a.append(d @ vt[0])
-        sig_b.append(g @ vt[0])
-        spread.append(sv[0] / np.sqrt(g.shape[0]))
-    return sig_a, sig_b, spread
+    G = G - G.mean(1, keepdims=True)
+    _, sv, vt = np.linalg.svd(G, full_matrices=False)           # (S, 3), (S, 3, 3): one LAPACK call each
+    D = D - np.nanmean(D, axis=1, keepdims=True)
+    sig_a = [d @ v[0] for d, v in zip(D, vt)]
+    sig_b = [g @ v[0] for g, v in zip(G, vt)]
+    return sig_a, sig_b, list(sv[:, 0] / np.sqrt(m))
 
 
 def _seen_points(t_a, a, b, min_valid: float, max_bridge_s: float):
