@@ -15,7 +15,9 @@ reading (``pipeline.read_trials``), clock alignment (``align.session.trial_clock
 clock models), pose refinement (``refined_poses``), calibration (the joint-offset calibration,
 ``calibrate_offsets``, and the rest of ``SessionRun``: static pose registration, bone lengths, the
 reference's static calibration), fusion (``fusekin.fuse_trial``) and writing (``fusekin.write``), each
-with its cost per extra fused frame. The stage functions are wrapped with timers; nothing else changes.
+in CPU seconds of the process (``time.process_time``: the machine is shared, and wall time there counts
+the others' work) with its CPU cost per extra fused frame. The stage functions are wrapped with timers;
+nothing else changes.
 """
 from __future__ import annotations
 
@@ -92,11 +94,11 @@ from fusekin.io.session import read_session
 T = dict.fromkeys(["read", "clocks", "poses", "offsets", "run", "fusion", "writing"], 0.0)
 def timed(name, f):
     def g(*a, **k):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         try:
             return f(*a, **k)
         finally:
-            T[name] += time.perf_counter() - t0
+            T[name] += time.process_time() - t0
     return g
 pipeline.read_trials = timed("read", pipeline.read_trials)
 for name, attr in (("clocks", "trial_clocks"), ("poses", "refined_poses"), ("offsets", "calibrate_offsets")):
@@ -113,7 +115,7 @@ STAGES = ("read", "clocks", "poses", "calibration", "fusion", "writing")
 
 
 def split_fuse(session: Path, out: Path) -> dict:
-    """Seconds of each stage of one ``fusekin fuse`` (the module docstring's split), in a fresh process."""
+    """CPU seconds of each stage of one ``fusekin fuse`` (the module docstring's split), in a fresh process."""
     r = subprocess.run([sys.executable, "-c", SPLIT, str(session), str(out)], capture_output=True, text=True)
     if r.returncode:
         raise SystemExit(f"the split failed on {session}: {r.stderr[-2000:]}")
@@ -138,14 +140,14 @@ def main(argv=None):
             split = {} if args.no_split else split_fuse(s, root / f"split_{m:g}.csv")
             rows.append((m, K, wall, cpu, rss, split))
             print(f"{m:5g} min trial: {K} fused frames, wall {wall:6.1f} s, CPU {cpu:6.1f} s, "
-                  f"peak RSS {rss / 2**20:6.0f} MiB" + (" | split: " + ", ".join(
+                  f"peak RSS {rss / 2**20:6.0f} MiB" + (" | split, CPU: " + ", ".join(
                       f"{k} {split[k]:.2f} s" for k in STAGES) if split else ""))
     (m0, k0, w0, c0, r0, s0), (m1, k1, w1, c1, r1, s1) = rows[0], rows[-1]
     print(f"{m1:g} min against {m0:g} min, per extra fused frame: {(w1 - w0) / (k1 - k0) * 1e6:.0f} us wall, "
           f"{(c1 - c0) / (k1 - k0) * 1e6:.0f} us CPU (bar <= 300); {(r1 - r0) / 1e6:.0f} MB more peak memory "
           f"(bar <= 60)")
     if s0 and s1:
-        print("  per extra fused frame, by stage (wall): " + ", ".join(
+        print("  per extra fused frame, by stage (CPU): " + ", ".join(
             f"{k} {(s1[k] - s0[k]) / (k1 - k0) * 1e6:.0f} us" for k in STAGES))
 
 
