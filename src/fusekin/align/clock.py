@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fusekin.align.xcorr import ncc_all_lags, on_grid, peak_of
 from fusekin.errors import AlignmentError
 from fusekin.models import settings
-from fusekin.align.xcorr import ncc_all_lags, on_grid, peak_of
 from fusekin.preprocess import fill_linear
 
 @dataclass(frozen=True)
