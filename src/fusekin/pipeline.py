@@ -275,12 +275,13 @@ def trial_times(session: Session, alignment: SessionAlignment, trial: Trial, rec
 
 def trial_angles(session: Session, trial: Trial, method: str, alignment: SessionAlignment,
                  calibration, recs: dict, bone_lengths=None, continuous: bool = False,
-                 filter_name: str = "wavelet", frame_cal: tuple | None = None) -> TrialAngles:
+                 filter_name: str = "wavelet", frame_cal: tuple | None = None, reference=None) -> TrialAngles:
     """Angles of the marker-based reference (``MB``), the six techniques, and ``SDK`` where the input
     carries orientations, for one trial, on the reference clock (or the first sensor's without one).
     ``filter_name`` applies to the markers and to the Kinect trajectories of select/single.
     ``frame_cal`` = (kind, technique -> FrameCalibration) adds each technique calibrated, with limb-plane
-    frames (``axial``), as ``<technique>_<kind>`` beside the raw one."""
+    frames (``axial``), as ``<technique>_<kind>`` beside the raw one. ``reference``: the trial's ``MB``
+    angles already computed (:func:`reference_angles`, same filter and model), shared by its methods."""
     ref = session.reference
     t_eval = trial_times(session, alignment, trial, recs)
     t_out = output_grid(t_eval[0], t_eval[-1], FUSED_RATE_HZ)
@@ -288,7 +289,7 @@ def trial_angles(session: Session, trial: Trial, method: str, alignment: Session
     model = body_model_for(trial.movement)
     angles = {}
     if ref is not None and ref in recs and calibration is not None:
-        angles["MB"] = reference_angles(recs[ref], calibration, filter_name, model)
+        angles["MB"] = reference_angles(recs[ref], calibration, filter_name, model) if reference is None else reference
     vertical = session.vertical if alignment.frame == "lab" else "y"
     angles.update(kinect_angles(comb, t_eval, continuous=continuous, vertical=vertical, model=model))
     if frame_cal is not None:
@@ -373,9 +374,9 @@ class SessionRun:
         return self._frame_cal[key]
 
     def angles(self, trial: Trial | str, method: str, continuous: bool = False,
-               filter_name: str = "wavelet", frame_calibration: str = "none") -> TrialAngles:
-        """Joint angles of one trial: the marker reference (``MB``), the six techniques and, for
-        ``single:SENSOR`` with SDK orientations, ``SDK`` (:func:`trial_angles`).
+               filter_name: str = "wavelet", frame_calibration: str = "none", reference=None) -> TrialAngles:
+        """Joint angles of one trial: the marker reference (``MB``, or ``reference`` if given), the six
+        techniques and, for ``single:SENSOR`` with SDK orientations, ``SDK`` (:func:`trial_angles`).
 
         Parameters
         ----------
@@ -396,7 +397,7 @@ class SessionRun:
         fc = None if frame_calibration == "none" else (
             frame_calibration, self.frame_calibration(method, frame_calibration, continuous, filter_name))
         return trial_angles(self.session, trial, method, self.alignment, self.calibration,
-                            self.recs(trial), self.bone_lengths, continuous, filter_name, fc)
+                            self.recs(trial), self.bone_lengths, continuous, filter_name, fc, reference)
 
     def combined(self, trial: Trial | str, method: str, filter_name: str = "wavelet") -> Skeleton:
         """One trial's Kinects combined into one skeleton (:func:`combine`).
@@ -419,8 +420,7 @@ class SessionRun:
         recs = self.recs(trial)
         t = trial_times(self.session, self.alignment, trial, recs)
         return combine(method, self.session, self.alignment, trial, recs,
-                       output_grid(t[0], t[-1], FUSED_RATE_HZ),
-                       self.bone_lengths, filter_name)
+                       output_grid(t[0], t[-1], FUSED_RATE_HZ), self.bone_lengths, filter_name)
 
 
 # ------------------------------------------------- one recording outside a session (fuse FILE)

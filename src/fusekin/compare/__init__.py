@@ -16,11 +16,9 @@ import tempfile
 from importlib import metadata
 from pathlib import Path
 
-import numpy as np
-
 from fusekin.batch import ITEM_ERRORS, open_executor, run_all
 from fusekin.compare.sections import build_sections
-from fusekin.compare.trial import TrialTask, score_trial
+from fusekin.compare.trial import TrialTask, jsonable, score_trials  # noqa: F401 (jsonable: public here)
 from fusekin.errors import FormatError
 from fusekin.io.output_paths import atomic_output
 from fusekin.io.session import read_session
@@ -87,21 +85,6 @@ def trial_key(session_dir: Path, trial) -> str:
     return h.hexdigest()[:20]
 
 
-def jsonable(x):
-    """``x`` with numpy arrays and scalars as lists and Python numbers, NaN as None (valid JSON)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None if np.isnan(x) else x
-    return x
-
-
 def prepare_folder(out: Path, cfg_hash: str, resume: bool, overwrite: bool) -> None:
     """Refuse to mix runs: an existing, non-empty folder needs ``resume`` (same configuration only) or
     ``overwrite`` (a fusekin report folder, or one holding our cache, is emptied first).
@@ -148,6 +131,28 @@ def _tasks(sessions, methods, filter_name, frame_calibration="none"):
     return tasks, keys
 
 
+def session_chunks(tasks, jobs: int) -> list[list[int]]:
+    """The tasks' indices grouped by session, in order, as the batch's items: a worker scoring a whole
+    session reads and aligns it once (a 50-trial session's alignment takes about as long as 20 of its
+    trials, and every worker that scored one of its trials did it again). With fewer sessions than
+    ``jobs``, each session is split into ``ceil(jobs / sessions)`` parts so that every worker has work.
+
+    >>> from fusekin.compare.trial import TrialTask
+    >>> ts = [TrialTask("S1", "a", ()), TrialTask("S1", "b", ()), TrialTask("S2", "c", ())]
+    >>> session_chunks(ts, 2), session_chunks(ts[:2], 2), session_chunks(ts[:2], 1)
+    ([[0, 1], [2]], [[0], [1]], [[0, 1]])
+    """
+    by: dict = {}
+    for i, t in enumerate(tasks):
+        by.setdefault(t.session, []).append(i)
+    parts = -(-max(int(jobs), 1) // max(len(by), 1))
+    out = []
+    for idx in by.values():
+        size = -(-len(idx) // min(parts, len(idx)))
+        out += [idx[j:j + size] for j in range(0, len(idx), size)]
+    return out
+
+
 def _run(tasks, keys, cache: Path, resume: bool, jobs: int, executor: str, progress):
     """Every task's result (from the cache where resumed) and the failures (session, trial, method, why)."""
     results = [None] * len(tasks)
@@ -157,18 +162,34 @@ def _run(tasks, keys, cache: Path, resume: bool, jobs: int, executor: str, progr
             if f.is_file():
                 results[i] = json.loads(f.read_text(encoding="utf-8"))
     todo = [i for i, r in enumerate(results) if r is None]
+    chunks = [[todo[j] for j in c] for c in session_chunks([tasks[i] for i in todo], jobs)]
+    texts, failed = {}, {}
 
-    def keep(j, res):
-        with atomic_output(cache / f"{keys[todo[j]]}.json") as fh:
-            fh.write(json.dumps(jsonable(res)))
+    def keep(c, res):
+        for i, r in zip(chunks[c], res):
+            if isinstance(r, str):                  # the trial failed (score_trials)
+                failed[i] = r
+                continue
+            # score_trial's result is already plain (jsonable): one dumps per trial here, in the parent
+            texts[i] = json.dumps(r)
+            with atomic_output(cache / f"{keys[i]}.json") as fh:
+                fh.write(texts[i])
 
+    def tick(done, total):                          # progress in trials, not chunks
+        if progress:
+            progress(len(todo) if done == total else len(texts) + len(failed), len(todo))
+
+    items = [[tasks[i] for i in c] for c in chunks]
     with open_executor(executor, jobs) as ex:
-        fresh, fails = run_all(score_trial, [tasks[i] for i in todo], jobs=jobs, progress=progress, executor=ex,
-                               catch=ITEM_ERRORS, on_result=keep)
-    for j, res in zip(todo, fresh):
+        _, fails = run_all(score_trials, items, jobs=jobs, progress=tick, executor=ex, catch=ITEM_ERRORS,
+                           on_result=keep)
+    for f in fails:                                 # a whole chunk failed: each of its trials, with its error
+        c = next(k for k, it in enumerate(items) if it is f.item)
+        failed.update({i: f.error for i in chunks[c]})
+    for i in todo:
         # the cached form, so that a fresh and a resumed run build the report from identical values
-        results[j] = None if res is None else json.loads(json.dumps(jsonable(res)))
-    failures = [(Path(f.item.session).name, f.item.trial, "*", f.error) for f in fails]
+        results[i] = json.loads(texts.pop(i)) if i in texts else None
+    failures = [(Path(tasks[i].session).name, tasks[i].trial, "*", failed[i]) for i in sorted(failed)]
     done = [r for r in results if r is not None]
     failures += [(Path(r["session"]).name, r["trial"], m, why) for r in done for m, why in r["failures"]]
     order = {(Path(t.session).name, t.trial): i for i, t in enumerate(tasks)}

@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from fusekin.align import equivalent_joints
+from fusekin.batch import ITEM_ERRORS
 from fusekin.errors import FusekinError
 from fusekin.io.session import read_session
-from fusekin.models import joint_names, kinect_model
-from fusekin.pipeline import SessionRun, primary_of
+from fusekin.models import body_model_for, joint_names, kinect_model
+from fusekin.pipeline import SessionRun, primary_of, reference_angles
 from fusekin.simulate.truth import load_trial_truth, load_truth
 from fusekin.validate import trial_scores
 
@@ -42,6 +43,21 @@ class TrialTask:
     methods: tuple
     filter_name: str = "wavelet"
     frame_calibration: str = "none"
+
+
+def jsonable(x):
+    """``x`` with numpy arrays and scalars as lists and Python numbers, NaN as None (valid JSON)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None if np.isnan(x) else x
+    return x
 
 
 def expand_methods(methods, kinects) -> list[str]:
@@ -130,9 +146,25 @@ def _primary_curves(curves: dict, trial, model) -> dict:
     return {m: np.round(c[:, j], 6).tolist() for m, c in curves.items()}
 
 
-def _one_method(run, trial, m, task, rate, target, out) -> None:
-    """Score one method of one trial into ``out`` (records, curves, positions, selection)."""
-    ta = run.angles(trial, m, filter_name=task.filter_name, frame_calibration=task.frame_calibration)
+def _reference(run, trial, recs, filter_name: str):
+    """The trial's marker-based angles (:func:`fusekin.pipeline.reference_angles`), computed once and
+    shared by its methods (they were the same array, recomputed per method); None where there are none
+    or they cannot be computed (each method then computes them itself and fails with its own message,
+    as before)."""
+    ref = run.session.reference
+    if ref not in recs or run.calibration is None:
+        return None
+    try:
+        return reference_angles(recs[ref], run.calibration, filter_name, body_model_for(trial.movement))
+    except (FusekinError, ValueError):
+        return None
+
+
+def _one_method(run, trial, m, task, rate, target, out, mb=None) -> None:
+    """Score one method of one trial into ``out`` (records, curves, positions, selection); ``mb``: the
+    trial's marker-based angles (:func:`_reference`)."""
+    ta = run.angles(trial, m, filter_name=task.filter_name, frame_calibration=task.frame_calibration,
+                    reference=mb)
     records, curves = trial_scores(ta, run.session.subject, trial, rate)
     out["records"][m] = [[r["joint"], r["method"], r["axis"], r["r"], r["rmse"]] for r in records]
     out["curves"][m] = _primary_curves(curves, trial, ta.model)
@@ -179,11 +211,34 @@ def score_trial(task: TrialTask) -> dict:
     except (FusekinError, ValueError, KeyError) as exc:
         out["failures"].append(["positions", str(exc)])
     rate = recs[session.reference].rate_hz if session.reference in recs else 30.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mb = _reference(run, trial, recs, task.filter_name)
     for m in methods:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                _one_method(run, trial, m, task, rate, target, out)
+                _one_method(run, trial, m, task, rate, target, out, mb)
         except (FusekinError, ValueError) as exc:
             out["failures"].append([m, str(exc)])
+    # plain here, in the worker: converting ~20,000 numbers was the parent's serial share of each trial
+    return jsonable(out)
+
+
+def score_trials(tasks) -> list:
+    """:func:`score_trial` over a chunk of tasks (the trials of one session, :func:`fusekin.compare.session_chunks`)
+    in one worker, so that the worker reads and aligns the session once for all of them.
+
+    Returns
+    -------
+    list
+        Per task, its result, or the message (str) of the error that failed it (:data:`fusekin.batch.ITEM_ERRORS`,
+        as :func:`fusekin.batch.run_all` records a failed item): one failed trial does not fail the chunk.
+    """
+    out = []
+    for task in tasks:
+        try:
+            out.append(score_trial(task))
+        except ITEM_ERRORS as exc:
+            out.append(str(exc))
     return out
