@@ -143,3 +143,21 @@ def test_bad_joint_definition_raises():
     model["joint"]["neck"]["euler"] = "ZXX"
     with pytest.raises(FormatError):
         joint_angles(np.zeros((1, 11, 3, 3)), model)
+
+
+def test_rotations_equal_scipy_from_matrix_at_every_orthogonality_error():
+    """The fast path (checks vectorised, then ``assume_valid``) gives scipy's own quaternions, for
+    rotations and for matrices off orthogonality by 1e-16 .. 1e-5 (where scipy projects them by SVD),
+    and refuses a reflection as scipy does."""
+    from fusekin.angles import rotations
+
+    rng = np.random.default_rng(3)
+    R = Rotation.random(500, random_state=4).as_matrix()
+    for eps in (0.0, 1e-16, 1e-13, 3e-13, 1e-12, 1e-9, 1e-5):
+        M = R + eps * rng.normal(size=R.shape)
+        for part in (M, M[:1]):                        # a stack that passes, and one that may not
+            assert np.array_equal(rotations(part).as_quat(), Rotation.from_matrix(part).as_quat()), eps
+    bad = R.copy()
+    bad[7] = -bad[7]                                   # determinant -1
+    with pytest.raises(ValueError, match="determinant"):
+        rotations(bad)

@@ -71,6 +71,42 @@ def _joint_table(model: dict):
     return rows
 
 
+def _det3(M: np.ndarray) -> np.ndarray:
+    """Determinants of (..., 3, 3) matrices by the rule of Sarrus (a LAPACK call per matrix is slower)."""
+    return (M[..., 0, 0] * (M[..., 1, 1] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 1])
+            - M[..., 0, 1] * (M[..., 1, 0] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 0])
+            + M[..., 0, 2] * (M[..., 1, 0] * M[..., 2, 1] - M[..., 1, 1] * M[..., 2, 0]))
+
+
+def rotations(M) -> Rotation:
+    """``scipy.spatial.transform.Rotation.from_matrix(M)`` for (K, 3, 3) matrices, at a tenth of its cost
+    when they are rotations already.
+
+    Without ``assume_valid``, scipy (1.17) refuses a non-positive determinant and replaces each matrix whose
+    gramian ``M M^T`` is not the identity within ``isclose(atol=1e-12)`` by its nearest rotation (SVD);
+    every other matrix gets the conversion of ``assume_valid=True``. Segment frames built from unit
+    vectors and their products pass both tests; so the tests are made here, vectorised, and only a stack
+    that fails one goes through the full ``from_matrix`` (same quaternions either way: checked against
+    scipy at orthogonality errors from 1e-16 to 1e-5 in ``tests/test_angles.py``).
+    """
+    M = np.asarray(M, dtype=float)
+    gram = M @ np.swapaxes(M, -1, -2)
+    valid = bool(np.all(np.isclose(gram, np.eye(3), rtol=1e-5, atol=1e-12)) and np.all(_det3(M) > 0))
+    return Rotation.from_matrix(M, assume_valid=valid)
+
+
+def _unwrap_each(out: np.ndarray, ang: np.ndarray, ok: np.ndarray, ks) -> None:
+    """``out[:, k] = degrees(unwrap(ang[:, i]))`` over each column's finite frames ``ok[:, i]``, for
+    ``k = ks[i]``; the columns finite throughout are unwrapped in one call (unwrap is per column)."""
+    full = ok.all(axis=0)
+    if full.any():
+        cols = np.flatnonzero(full)
+        out[:, np.asarray(ks)[cols]] = np.degrees(np.unwrap(ang[:, cols], axis=0))
+    for i in np.flatnonzero(~full):
+        if ok[:, i].any():
+            out[ok[:, i], ks[i]] = np.degrees(np.unwrap(ang[ok[:, i], i], axis=0))
+
+
 def euler_unwrapped(R, sequence: str = DEFAULT_SEQUENCE) -> np.ndarray:
     """Euler angles of a time series of rotation matrices, unwrapped over time, degrees.
 
@@ -91,7 +127,7 @@ def euler_unwrapped(R, sequence: str = DEFAULT_SEQUENCE) -> np.ndarray:
     out = np.full(R.shape[:-2] + (3,), np.nan)
     ok = np.isfinite(R).all(axis=(-2, -1))
     if ok.any():
-        ang = Rotation.from_matrix(R[ok]).as_euler(_check_sequence(sequence))
+        ang = rotations(R[ok]).as_euler(_check_sequence(sequence))
         out[ok] = np.degrees(np.unwrap(ang, axis=0))
     return out
 
@@ -146,10 +182,8 @@ def joint_angles(R_segments, body_model: dict | None = None) -> np.ndarray:
         if not ok.any():
             continue
         ang = np.full((N, len(ks), 3), np.nan)
-        ang[ok] = Rotation.from_matrix(rel[ok]).as_euler(seq)
-        for i, k in enumerate(ks):
-            if ok[:, i].any():
-                out[ok[:, i], k] = np.degrees(np.unwrap(ang[ok[:, i], i], axis=0))
+        ang[ok] = rotations(rel[ok]).as_euler(seq)
+        _unwrap_each(out, ang, ok, ks)
     return out
 
 
@@ -166,4 +200,4 @@ def angle_columns(methods, body_model: dict | None = None) -> list[str]:
 
 
 __all__ = ["DEFAULT_SEQUENCE", "angle_axes", "angle_columns", "euler_unwrapped", "joint_angles",
-           "relative_orientation"]
+           "relative_orientation", "rotations"]
