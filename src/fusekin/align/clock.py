@@ -12,6 +12,8 @@ event seen by the device at ``t_dev`` happens at ``t_dev + lag_s`` on the refere
 """
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -148,6 +150,34 @@ def _ncc_all_lags(a: np.ndarray, b: np.ndarray):
     return m, np.clip(r, -1.0, 1.0), n.astype(int)
 
 
+_CORR: OrderedDict = OrderedDict()
+_CORR_SIZE = 64
+_CORR_LOCK = threading.Lock()
+
+
+def _grid_correlation(t_a, a, t_b, b, fs: float):
+    """``(ga, gb, m, r, n)``: both signals on their grids (:func:`_on_grid`) and their correlation at every
+    lag (:func:`_ncc_all_lags`), read-only, remembered for the last few signal pairs by their bytes.
+    :func:`estimate_clock` repeats its caller's whole-record estimate about another search centre (a
+    movement trial shorter than a window has nothing else): the resampling and the correlations, the cost
+    of the alignment, are the same; only the search range differs."""
+    key = (float(fs), t_a.tobytes(), a.tobytes(), t_b.tobytes(), b.tobytes())
+    with _CORR_LOCK:
+        hit = _CORR.get(key)
+        if hit is not None:
+            _CORR.move_to_end(key)
+            return hit
+    ga, gb = _on_grid(t_a, a, fs), _on_grid(t_b, b, fs)
+    out = (ga, gb, *_ncc_all_lags(ga, gb))
+    for x in out:
+        x.flags.writeable = False
+    with _CORR_LOCK:
+        _CORR[key] = out
+        while len(_CORR) > _CORR_SIZE:
+            _CORR.popitem(last=False)
+    return out
+
+
 def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | None = None,
                  center_s: float | None = None, refine: bool = True,
                  min_overlap_s: float | None = None) -> LagEstimate:
@@ -194,11 +224,10 @@ def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | Non
         max_lag_s = float(settings()["sync"]["max_lag_s"])
     if fs is None:
         fs = max(_median_rate(t_a), _median_rate(t_b))
-    ga, gb = _on_grid(t_a, a, fs), _on_grid(t_b, b, fs)
+    ga, gb, m, r, n = _grid_correlation(t_a, a, t_b, b, fs)
     base = t_b[0] - t_a[0]                      # lag of grid shift m = 0
     if center_s is None:
         center_s = base
-    m, r, n = _ncc_all_lags(ga, gb)
     if min_overlap_s is None:
         min_overlap = 0.5 * min(np.isfinite(ga).sum(), np.isfinite(gb).sum())
     else:

@@ -7,6 +7,7 @@ A reader is its format's specifics (header, separator, layout) on top of these."
 from __future__ import annotations
 
 import gzip
+import itertools
 import os
 import stat
 import warnings
@@ -162,7 +163,12 @@ def parse_block(rows, line_no, path, columns=None) -> np.ndarray:
     """
     try:
         if all(_plain_number_text(",".join(r)) for r in rows):
-            return np.array(rows, dtype=str).astype(float)
+            # float() of every field, as numpy's str -> float cast does (same values, bit for bit), at a
+            # third of its cost: no array of strings in between
+            if not rows or len({len(r) for r in rows}) > 1:
+                return np.array(rows, dtype=str).astype(float)
+            flat = itertools.chain.from_iterable(rows)
+            return np.fromiter(map(float, flat), float, len(rows) * len(rows[0])).reshape(len(rows), -1)
     except ValueError:
         pass
     out = np.empty((len(rows), len(rows[0])))
