@@ -42,16 +42,25 @@ class SessionAlignment:
     offsets: dict = field(default_factory=dict)      # sensor -> JointOffsets
     calibration: str = "none"                        # how the offsets were found, or why not
     landmarks: LandmarkCalibration | None = None     # the reference's cluster-carried joint centres
+    # the last few corrected recordings, (sensor, recording, result): every combination method of a
+    # trial corrects the same recordings, and each correction builds every frame's segment frames
+    _corrected: list = field(default_factory=list, repr=False, compare=False)
 
     def corrected(self, sensor: str, rec: KinectRecording) -> KinectRecording:
         """The recording with the sensor's calibrated joint offsets removed (itself when there are none).
 
         The segment frames that carry the offsets are built from the frame's own Tracked and Inferred
-        joints (:func:`fusekin.align.offsets.apply_offsets`)."""
+        joints (:func:`fusekin.align.offsets.apply_offsets`). The result is remembered for the last few
+        recordings (the same object ``rec``: recordings are not modified in place)."""
         off = self.offsets.get(sensor)
         if off is None or not off.calibrated.any():
             return rec
-        return replace(rec, joints=apply_offsets(rec.joints, off, tracked_only(rec)))
+        for s, r, out in self._corrected:
+            if s == sensor and r is rec:
+                return out
+        out = replace(rec, joints=apply_offsets(rec.joints, off, tracked_only(rec)))
+        self._corrected = [(sensor, rec, out)] + self._corrected[:3]
+        return out
 
     def report(self) -> dict:
         return {
