@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusekin.align import (SensorPose, SessionAlignment, align_session, equivalent_joints, tracked_only,
-                           uncalibrated_sd)
+from fusekin.align import SensorPose, SessionAlignment, align_session, tracked_only, uncalibrated_sd
 from fusekin.angles import angle_columns, joint_angles
 from fusekin.errors import AlignmentError, FormatError
 from fusekin.frames.kinect import sdk_segment_frames
@@ -204,7 +203,7 @@ def _combine_select(session, alignment, trial, recs, present, t_out, filter_name
         raise AlignmentError(f"trial {trial.id}: selection needs the marker reference to choose, "
                              "and this trial has none (use --fusion ukf)")
     cands = _each_on_grid(recs, alignment, trial, present, t_out, filter_name)
-    target = resample_cubic(recs[ref].t, equivalent_joints(recs[ref], session.markerset, alignment.landmarks),
+    target = resample_cubic(recs[ref].t, alignment.equivalents(trial.id, recs[ref], session.markerset),
                             t_out)
     scores = selection_scores(cands, target)
     choice = choose_sensors(scores)

@@ -17,13 +17,13 @@ import numpy as np
 from fusekin.align.clock import ClockModel, LagEstimate, clock_jump, estimate_clock, estimate_lag_points
 from fusekin.align.offsets import apply_offsets, estimate_offsets, fit_pose
 from fusekin.align.registration import SensorPose, refit_pose, register_sensor
-from fusekin.align.targets import (LandmarkCalibration, StaticTarget, mean_tracked, static_target, tracked_only,
-                                   trial_target)
+from fusekin.align.targets import (LandmarkCalibration, StaticTarget, equivalent_joints, mean_tracked, static_target,
+                                   tracked_only, trial_target)
 from fusekin.errors import AlignmentError
 from fusekin.frames.transport import detached_joints, length_tolerance, static_lengths
 from fusekin.models import kinect_model, settings
 from fusekin.preprocess import resample_cubic
-from fusekin.recording import KinectRecording
+from fusekin.recording import KinectRecording, MarkerRecording
 
 if TYPE_CHECKING:                                   # the manifest only: align/ reads no files
     from fusekin.io.session import Session
@@ -45,6 +45,17 @@ class SessionAlignment:
     # the last few corrected recordings, (sensor, recording, result): every combination method of a
     # trial corrects the same recordings, and each correction builds every frame's segment frames
     _corrected: list = field(default_factory=list, repr=False, compare=False)
+    # trial id -> (reference recording, its marker equivalents (N, 25, 3)), as computed for the clocks
+    _equivalents: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def equivalents(self, trial_id: str, ref: MarkerRecording, marker_set: str) -> np.ndarray:
+        """A trial's marker equivalents of the Kinect joints (:func:`~fusekin.align.targets.equivalent_joints`
+        with the session's landmarks), (N, 25, 3) lab metres, read-only: those the alignment computed for
+        the trial's clock when ``ref`` is the very recording it aligned, else computed now."""
+        hit = self._equivalents.get(trial_id)
+        if hit is not None and hit[0] is ref:
+            return hit[1]
+        return equivalent_joints(ref, marker_set, self.landmarks)
 
     def corrected(self, sensor: str, rec: KinectRecording) -> KinectRecording:
         """The recording with the sensor's calibrated joint offsets removed (itself when there are none).
@@ -144,6 +155,9 @@ def align_session(session: Session, recordings: dict, unreadable: dict | None = 
         tgt = trial_target(recordings[tr.id], ref, target.anchor, session.markerset, target.landmarks)
         if tgt is not None:
             targets[tr.id] = tgt
+            if ref in recordings[tr.id]:                # kept for select and the position error
+                tgt[1].flags.writeable = False
+                al._equivalents[tr.id] = (recordings[tr.id][ref], tgt[1])
             trial_clocks(al, tr.id, recordings[tr.id], tgt, kinects, target.anchor if ref is None else None,
                          lengths, sync, tol)
     if refine:

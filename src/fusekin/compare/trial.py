@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from fusekin.align import equivalent_joints
 from fusekin.batch import ITEM_ERRORS
 from fusekin.errors import FusekinError
 from fusekin.io.session import read_session
@@ -109,7 +108,7 @@ def position_target(run: SessionRun, trial, recs: dict) -> tuple[str, np.ndarray
         tr = load_trial_truth(root, trial.id)
         return "truth", np.asarray(tr["t"], float), np.asarray(tr["joints"], float)
     ref = recs[run.session.reference]
-    return "markers", ref.t, equivalent_joints(ref, run.session.markerset, run.alignment.landmarks)
+    return "markers", ref.t, run.alignment.equivalents(trial.id, ref, run.session.markerset)
 
 
 def position_error(comb, t: np.ndarray, target: np.ndarray) -> dict:
