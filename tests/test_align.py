@@ -249,3 +249,25 @@ def test_robust_register_nan_rows_and_scale():
     np.testing.assert_allclose(reg.transform.R, R0, atol=1e-9)
     assert np.isnan(reg.residuals[[4, 7]]).all()
     assert not reg.inliers[[2, 4, 7, 11]].any() and reg.inliers.sum() == 16
+
+
+def test_lag_reuses_the_correlation_of_the_same_signals_and_only_the_search_differs():
+    """estimate_lag about another centre on the same signals takes the kept grids and correlations
+    (no new entry) and gives what a fresh computation gives; the kept arrays are read-only."""
+    from fusekin.align import correlation
+    from fusekin.align.clock import estimate_lag
+
+    t = np.arange(600) / 100.0
+    x = np.sin(2 * np.pi * 0.4 * t) + 0.3 * np.sin(2 * np.pi * 1.3 * t)
+    t_dev = np.arange(180) / 30.0
+    dev = np.interp(t_dev + 0.25, t, x)                 # the device lags the reference by 0.25 s
+    correlation._CORR.clear()
+    first = estimate_lag(t_dev, dev, t, x, max_lag_s=1.0)
+    assert len(correlation._CORR) == 1 and abs(first.lag_s - 0.25) < 0.01
+    again = estimate_lag(t_dev, dev, t, x, max_lag_s=1.0, center_s=0.2)
+    assert len(correlation._CORR) == 1
+    correlation._CORR.clear()
+    assert repr(estimate_lag(t_dev, dev, t, x, max_lag_s=1.0, center_s=0.2)) == repr(again)   # NaN too
+    ga = next(iter(correlation._CORR.values()))[0]
+    with pytest.raises(ValueError):
+        ga[0] = 0.0

@@ -12,16 +12,14 @@ event seen by the device at ``t_dev`` happens at ``t_dev + lag_s`` on the refere
 """
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import fft as sfft
 
+from fusekin.align.correlation import grid_correlation
 from fusekin.errors import AlignmentError
 from fusekin.models import settings
-from fusekin.preprocess import fill_linear, resample_cubic
+from fusekin.preprocess import fill_linear
 
 @dataclass(frozen=True)
 class LagEstimate:
@@ -113,71 +111,6 @@ def _median_rate(t: np.ndarray) -> float:
     return 1.0 / dt
 
 
-def _on_grid(t, x, fs):
-    """Cubic-spline resampling onto a uniform grid starting at t[0]; standardised (zero mean, unit SD)."""
-    n = int(np.floor((t[-1] - t[0]) * fs + 1e-9)) + 1
-    g = resample_cubic(t, x, t[0] + np.arange(n) / fs)
-    sd = np.nanstd(g)
-    if not np.isfinite(sd) or sd == 0:
-        raise AlignmentError("signal is constant or empty: no structure to align")
-    # standardising first keeps the running sums below well conditioned
-    return (g - np.nanmean(g)) / sd
-
-
-def _ncc_all_lags(a: np.ndarray, b: np.ndarray):
-    """Pearson r between a[k] and b[k + m] over their overlap, for every m, NaN-aware, by FFT.
-
-    Returns (m, r, n): m from -(len(a) - 1) to len(b) - 1, r (NaN where undefined), overlap counts.
-    """
-    wa, wb = np.isfinite(a), np.isfinite(b)
-    a0, b0 = np.where(wa, a, 0.0), np.where(wb, b, 0.0)
-    L = sfft.next_fast_len(a.size + b.size - 1, real=True)
-    # correlation sum_k u[k] v[k+m] = convolution of v with reversed u
-    FA = sfft.rfft(np.stack([wa, a0, a0 * a0])[:, ::-1].astype(float), L, axis=1)
-    FB = sfft.rfft(np.stack([wb, b0, b0 * b0]).astype(float), L, axis=1)
-    pairs = ((0, 0), (1, 0), (0, 1), (1, 1), (2, 0), (0, 2))
-    prods = np.stack([FA[i] * FB[j] for i, j in pairs])
-    c = sfft.irfft(prods, L, axis=1)[:, : a.size + b.size - 1]
-    n, sa, sb, sab, saa, sbb = c
-    n = np.rint(n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cov = sab - sa * sb / n
-        va = saa - sa * sa / n
-        vb = sbb - sb * sb / n
-        r = cov / np.sqrt(va * vb)
-    r[(n < 3) | ~(va > 0) | ~(vb > 0)] = np.nan
-    m = np.arange(-(a.size - 1), b.size)
-    return m, np.clip(r, -1.0, 1.0), n.astype(int)
-
-
-_CORR: OrderedDict = OrderedDict()
-_CORR_SIZE = 64
-_CORR_LOCK = threading.Lock()
-
-
-def _grid_correlation(t_a, a, t_b, b, fs: float):
-    """``(ga, gb, m, r, n)``: both signals on their grids (:func:`_on_grid`) and their correlation at every
-    lag (:func:`_ncc_all_lags`), read-only, remembered for the last few signal pairs by their bytes.
-    :func:`estimate_clock` repeats its caller's whole-record estimate about another search centre (a
-    movement trial shorter than a window has nothing else): the resampling and the correlations, the cost
-    of the alignment, are the same; only the search range differs."""
-    key = (float(fs), t_a.tobytes(), a.tobytes(), t_b.tobytes(), b.tobytes())
-    with _CORR_LOCK:
-        hit = _CORR.get(key)
-        if hit is not None:
-            _CORR.move_to_end(key)
-            return hit
-    ga, gb = _on_grid(t_a, a, fs), _on_grid(t_b, b, fs)
-    out = (ga, gb, *_ncc_all_lags(ga, gb))
-    for x in out:
-        x.flags.writeable = False
-    with _CORR_LOCK:
-        _CORR[key] = out
-        while len(_CORR) > _CORR_SIZE:
-            _CORR.popitem(last=False)
-    return out
-
-
 def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | None = None,
                  center_s: float | None = None, refine: bool = True,
                  min_overlap_s: float | None = None) -> LagEstimate:
@@ -224,7 +157,7 @@ def estimate_lag(t_a, a, t_b, b, max_lag_s: float | None = None, fs: float | Non
         max_lag_s = float(settings()["sync"]["max_lag_s"])
     if fs is None:
         fs = max(_median_rate(t_a), _median_rate(t_b))
-    ga, gb, m, r, n = _grid_correlation(t_a, a, t_b, b, fs)
+    ga, gb, m, r, n = grid_correlation(t_a, a, t_b, b, fs)
     base = t_b[0] - t_a[0]                      # lag of grid shift m = 0
     if center_s is None:
         center_s = base

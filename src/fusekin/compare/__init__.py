@@ -153,8 +153,9 @@ def session_chunks(tasks, jobs: int) -> list[list[int]]:
     return out
 
 
-def _run(tasks, keys, cache: Path, resume: bool, jobs: int, executor: str, progress):
-    """Every task's result (from the cache where resumed) and the failures (session, trial, method, why)."""
+def _run(tasks, keys, cache: Path, resume: bool, jobs: int, ex, progress):
+    """Every task's result (from the cache where resumed) and the failures (session, trial, method, why),
+    on the executor ``ex`` (:func:`fusekin.batch.open_executor`; None: in this process)."""
     results = [None] * len(tasks)
     if resume:
         for i, k in enumerate(keys):
@@ -180,9 +181,8 @@ def _run(tasks, keys, cache: Path, resume: bool, jobs: int, executor: str, progr
             progress(len(todo) if done == total else len(texts) + len(failed), len(todo))
 
     items = [[tasks[i] for i in c] for c in chunks]
-    with open_executor(executor, jobs) as ex:
-        _, fails = run_all(score_trials, items, jobs=jobs, progress=tick, executor=ex, catch=ITEM_ERRORS,
-                           on_result=keep)
+    _, fails = run_all(score_trials, items, jobs=jobs, progress=tick, executor=ex, catch=ITEM_ERRORS,
+                       on_result=keep)
     for f in fails:                                 # a whole chunk failed: each of its trials, with its error
         c = next(k for k, it in enumerate(items) if it is f.item)
         failed.update({i: f.error for i in chunks[c]})
@@ -253,10 +253,12 @@ def compare_cohort(sessions, out_dir, methods=DEFAULT_METHODS, jobs: int = 1, ex
     sessions = [Path(s) for s in sessions]
     tasks, keys = _tasks(sessions, methods, filter_name, frame_calibration)
     prepare_folder(out, h, resume, overwrite)
-    results, failures = _run(tasks, keys, out / "cache" / h, resume, jobs, executor, progress)
-    expanded = list(dict.fromkeys(m for r in results for m in r["methods"]))
-    sections = build_sections(results, expanded, failures, provenance(command, cfg, h, sessions, origin),
-                              figures)
+    with open_executor(executor, jobs) as ex:
+        results, failures = _run(tasks, keys, out / "cache" / h, resume, jobs, ex, progress)
+        expanded = list(dict.fromkeys(m for r in results for m in r["methods"]))
+        # the curve figures (seconds each, one per movement) are drawn by the same workers, in parallel
+        sections = build_sections(results, expanded, failures, provenance(command, cfg, h, sessions, origin),
+                                  figures, render=map if ex is None else ex.map)
     files = write_report(out, "fusekin compare: fusion against selection and the plain average", sections)
     with atomic_output(out / MARKER) as fh:
         fh.write(json.dumps({"config_hash": h, "config": cfg, "trials": len(tasks), "failed": len(failures)},

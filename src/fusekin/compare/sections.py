@@ -24,8 +24,17 @@ def _subject_curves(results, movement, method, tech, axis_index):
         return np.stack([np.nanmean(v, axis=0) for _, v in sorted(per.items())]) if per else None
 
 
-def curve_figure(results, movement: str, methods, agg) -> Figure | None:
-    """The movement's mean ± SD curves (primary joint, every axis and technique), methods overlaid."""
+def curve_figures(results, movements_, methods, agg, render=map) -> list[Figure]:
+    """Per movement with curves, its mean ± SD curves (primary joint, every axis and technique), methods
+    overlaid; drawn by ``render(plot_method_curves, *argument lists)``: ``map``, or an executor's ``map``
+    that draws them in parallel (seconds each; the same figures)."""
+    plots = [p for p in (_curve_plot(results, mv, methods, agg) for mv in movements_) if p is not None]
+    pngs = render(plot_method_curves, *zip(*[p[0] for p in plots])) if plots else []
+    return [Figure(f"curves_{mv}", png, caption) for (_, mv, caption), png in zip(plots, pngs)]
+
+
+def _curve_plot(results, movement: str, methods, agg):
+    """``(plot_method_curves arguments, movement, caption)`` of one movement, or None without curves."""
     res = [r for r in results if r["movement"] == movement and r["curves"]]
     if not res:
         return None
@@ -46,14 +55,13 @@ def curve_figure(results, movement: str, methods, agg) -> Figure | None:
                     e = agg[m].get((movement, joint, a, tech, "rmse"))
                     stats[(tech, m, a)] = (r["mean"] if r else np.nan, e["mean"] if e else np.nan)
     n = mb[axes[0]].shape[0]
-    png = plot_method_curves(mb, curves, stats, f"{movement}, {joint}", n)
-    return Figure(f"curves_{movement}", png,
-                  f"{movement}: {joint} angles per technique (rows) and axis (columns): each method's mean "
-                  f"curve over subjects (n = {n}; each subject the mean of its repetitions) on the marker "
-                  "reference (black, band: ± SD over subjects; the methods' SDs are in Table 1). In each "
-                  "panel: each method's r and RMSE (deg), mean over subjects. The y "
-                  "limits follow the reference and the methods that track it; a method outside them is "
-                  "drawn dashed and clipped, and marked off-scale.")
+    return ((mb, curves, stats, f"{movement}, {joint}", n), movement,
+            f"{movement}: {joint} angles per technique (rows) and axis (columns): each method's mean "
+            f"curve over subjects (n = {n}; each subject the mean of its repetitions) on the marker "
+            "reference (black, band: ± SD over subjects; the methods' SDs are in Table 1). In each "
+            "panel: each method's r and RMSE (deg), mean over subjects. The y "
+            "limits follow the reference and the methods that track it; a method outside them is "
+            "drawn dashed and clipped, and marked off-scale.")
 
 
 def selection_table(results) -> Table | None:
@@ -102,8 +110,10 @@ def failure_table(failures) -> Table:
                  [] if failures else ["None: every trial of every method was scored."])
 
 
-def build_sections(results, methods, failures, provenance: list[list[str]], figures: bool = True) -> list[Section]:
-    """Every section of the report, in reading order (without figures when ``figures`` is False)."""
+def build_sections(results, methods, failures, provenance: list[list[str]], figures: bool = True,
+                   render=map) -> list[Section]:
+    """Every section of the report, in reading order (without figures when ``figures`` is False; the
+    curve figures drawn by ``render``, :func:`curve_figures`)."""
     agg = tb.aggregated(results, methods)
     n_subj = len({r["subject"] for r in results})
     mvs = [m for m in movements() if any(r["movement"] == m for r in results)]
@@ -118,9 +128,8 @@ def build_sections(results, methods, failures, provenance: list[list[str]], figu
     curves = Section("curves", "Curves per movement and axis", [])
     for mv in mvs:
         t1.items += [tb.table1(results, mv, "r", methods, agg), tb.table1(results, mv, "rmse", methods, agg)]
-        fig = curve_figure(results, mv, methods, agg) if figures else None
-        if fig is not None:
-            curves.items.append(fig)
+    if figures:
+        curves.items += curve_figures(results, mvs, methods, agg, render)
     pos_t, rho_t, pts = tb.position_tables(results, methods)
     pos = Section("positions", "Joint-position error and occlusion", [pos_t, rho_t])
     if figures and any(len(p) for p in pts.values()):
