@@ -67,7 +67,10 @@ def trial_scores(ta: TrialAngles, subject: str, trial, rate_hz: float, sd: dict 
         raise AlignmentError(f"trial {trial.id}: no movement found in the reference {pj} {pax} angle "
                              f"({exc})") from None
     gap = int(cfg["time_normalise"]["max_gap_frames"])
-    curves = {m: time_normalise(v, start, stop, max_gap_frames=gap) for m, v in ta.angles.items()}
+    # every technique in one call: their columns share the splines of a validity mask (same values)
+    names = list(ta.angles)
+    normed = time_normalise(np.stack([ta.angles[m] for m in names], axis=1), start, stop, max_gap_frames=gap)
+    curves = {m: normed[:, i] for i, m in enumerate(names)}
     records = []
     for m, c in curves.items():
         if m == "MB":

@@ -49,6 +49,8 @@ def jsonable(x):
     if isinstance(x, dict):
         return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
+        if all(type(v) is float for v in x):            # the bulk: a row of plain floats, NaN -> None
+            return [None if v != v else v for v in x]
         return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
         return jsonable(x.tolist())
