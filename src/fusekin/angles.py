@@ -71,11 +71,19 @@ def _joint_table(model: dict):
     return rows
 
 
-def _det3(M: np.ndarray) -> np.ndarray:
-    """Determinants of (..., 3, 3) matrices by the rule of Sarrus (a LAPACK call per matrix is slower)."""
-    return (M[..., 0, 0] * (M[..., 1, 1] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 1])
-            - M[..., 0, 1] * (M[..., 1, 0] * M[..., 2, 2] - M[..., 1, 2] * M[..., 2, 0])
-            + M[..., 0, 2] * (M[..., 1, 0] * M[..., 2, 1] - M[..., 1, 1] * M[..., 2, 0]))
+def _is_rotation(M: np.ndarray) -> np.ndarray:
+    """(K,) bool: scipy's own test of (K, 3, 3) matrices (1.17, ``Rotation.from_matrix``): the gramian
+    ``M M^T`` within ``isclose(rtol=1e-5, atol=1e-12)`` of the identity, and a positive determinant.
+    Entry by entry over the stack (a matrix product per 3 x 3 matrix costs ten times more)."""
+    C = np.moveaxis(M, 0, -1)                                   # (3, 3, K)
+    ok = np.ones(M.shape[0], dtype=bool)
+    for i in range(3):
+        for j in range(i, 3):
+            g = C[i, 0] * C[j, 0] + C[i, 1] * C[j, 1] + C[i, 2] * C[j, 2]
+            ok &= np.abs(g - (i == j)) <= 1e-12 + 1e-5 * (i == j)
+    det = (C[0, 0] * (C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]) - C[0, 1] * (C[1, 0] * C[2, 2] - C[1, 2] * C[2, 0])
+           + C[0, 2] * (C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]))
+    return ok & (det > 0)
 
 
 def rotations(M) -> Rotation:
@@ -85,26 +93,26 @@ def rotations(M) -> Rotation:
     Without ``assume_valid``, scipy (1.17) refuses a non-positive determinant and replaces each matrix whose
     gramian ``M M^T`` is not the identity within ``isclose(atol=1e-12)`` by its nearest rotation (SVD);
     every other matrix gets the conversion of ``assume_valid=True``. Segment frames built from unit
-    vectors and their products pass both tests; so the tests are made here, vectorised, and only a stack
-    that fails one goes through the full ``from_matrix`` (same quaternions either way: checked against
-    scipy at orthogonality errors from 1e-16 to 1e-5 in ``tests/test_angles.py``).
+    vectors and their products pass both tests; so the tests are made here, vectorised
+    (:func:`_is_rotation`), and only a stack that fails one goes through the full ``from_matrix`` (same
+    quaternions either way: checked against scipy at orthogonality errors from 1e-16 to 1e-5 in
+    ``tests/test_angles.py``).
     """
     M = np.asarray(M, dtype=float)
-    gram = M @ np.swapaxes(M, -1, -2)
-    valid = bool(np.all(np.isclose(gram, np.eye(3), rtol=1e-5, atol=1e-12)) and np.all(_det3(M) > 0))
-    return Rotation.from_matrix(M, assume_valid=valid)
+    return Rotation.from_matrix(M, assume_valid=bool(_is_rotation(M.reshape(-1, 3, 3)).all()))
 
 
 def _unwrap_each(out: np.ndarray, ang: np.ndarray, ok: np.ndarray, ks) -> None:
     """``out[:, k] = degrees(unwrap(ang[:, i]))`` over each column's finite frames ``ok[:, i]``, for
-    ``k = ks[i]``; the columns finite throughout are unwrapped in one call (unwrap is per column)."""
-    full = ok.all(axis=0)
-    if full.any():
-        cols = np.flatnonzero(full)
-        out[:, np.asarray(ks)[cols]] = np.degrees(np.unwrap(ang[:, cols], axis=0))
-    for i in np.flatnonzero(~full):
-        if ok[:, i].any():
-            out[ok[:, i], ks[i]] = np.degrees(np.unwrap(ang[ok[:, i], i], axis=0))
+    ``k = ks[i]``; the columns that share their finite frames in one call (unwrap is per column)."""
+    ks = np.asarray(ks)
+    packed = np.ascontiguousarray(np.packbits(ok, axis=0).T)              # (C, ceil(N / 8)): a mask's key
+    _, first, inverse = np.unique(packed.view(np.dtype((np.void, packed.shape[1]))).ravel(),
+                                  return_index=True, return_inverse=True)
+    for g, c0 in enumerate(first):
+        rows, cols = np.flatnonzero(ok[:, c0]), np.flatnonzero(np.ravel(inverse) == g)
+        if rows.size:
+            out[np.ix_(rows, ks[cols])] = np.degrees(np.unwrap(ang[np.ix_(rows, cols)], axis=0))
 
 
 def euler_unwrapped(R, sequence: str = DEFAULT_SEQUENCE) -> np.ndarray:
@@ -137,14 +145,16 @@ def joint_angles(R_segments, body_model: dict | None = None) -> np.ndarray:
 
     Parameters
     ----------
-    R_segments : array_like, shape (N, S, 3, 3)
-        Segment frames [eta zeta xi] in the body model's segment order (S = 11 for body11).
+    R_segments : array_like, shape (N, ..., S, 3, 3)
+        Segment frames [eta zeta xi] in the body model's segment order (S = 11 for body11); axes between
+        time and the segments (e.g. the six techniques' frames stacked) are a batch, each member
+        unwrapped over time on its own, all in one scipy call per Euler sequence.
     body_model : dict, optional
         Parsed body model; default ``models/body11.toml``.
 
     Returns
     -------
-    ndarray, shape (N, J, 3)
+    ndarray, shape (N, ..., J, 3)
         Degrees, per joint (J = 10, the model's joint order) the rotations of its Euler sequence, named by
         :func:`angle_axes` (``xi, eta, zeta`` for ``ZXY``). Zero in the reference pose when the segment
         frames coincide there. NaN where either segment frame is NaN.
@@ -169,22 +179,25 @@ def joint_angles(R_segments, body_model: dict | None = None) -> np.ndarray:
     model = body_model if body_model is not None else models.body_model()
     R = np.asarray(R_segments, dtype=float)
     rows = _joint_table(model)
-    N = R.shape[0]
-    out = np.full((N, len(rows), 3), np.nan)
+    N, batch, J = R.shape[0], R.shape[1:-3], len(rows)
+    B = int(np.prod(batch))
+    R = R.reshape((N, B) + R.shape[-3:])                        # (N, B, S, 3, 3)
+    out = np.full((N, B * J, 3), np.nan)                         # column b * J + joint
     groups: dict = {}
     for k, row in enumerate(rows):
         groups.setdefault(row[3], []).append(k)
     # one scipy call per Euler sequence, not per joint (the calls dominate a single frame's cost); each
-    # joint is then unwrapped over its own finite frames, as euler_unwrapped does
+    # joint (of each batch member) is then unwrapped over its own finite frames, as euler_unwrapped does
     for seq, ks in groups.items():
-        rel = np.stack([relative_orientation(R[:, rows[k][1]], R[:, rows[k][2]]) for k in ks], axis=1)
+        prox, dist = [rows[k][1] for k in ks], [rows[k][2] for k in ks]
+        rel = relative_orientation(R[:, :, prox], R[:, :, dist]).reshape(N, B * len(ks), 3, 3)
         ok = np.isfinite(rel).all(axis=(-2, -1))
         if not ok.any():
             continue
-        ang = np.full((N, len(ks), 3), np.nan)
+        ang = np.full((N, B * len(ks), 3), np.nan)
         ang[ok] = rotations(rel[ok]).as_euler(seq)
-        _unwrap_each(out, ang, ok, ks)
-    return out
+        _unwrap_each(out, ang, ok, [b * J + k for b in range(B) for k in ks])
+    return out.reshape((N,) + batch + (J, 3))
 
 
 def angle_columns(methods, body_model: dict | None = None) -> list[str]:

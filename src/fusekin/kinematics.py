@@ -92,8 +92,12 @@ def kinect_angles(combined, t_eval: np.ndarray, methods=TECHNIQUES, continuous: 
     :class:`FrameCalibration` (None: uncalibrated)."""
     joints = resample_cubic(combined.t, combined.joints, t_eval) @ technique_space(vertical).T
     cals = calibrations or {}
-    return {m: technique_angles(joints, m, cals[m].offset if m in cals else None, model, continuous, axial,
-                                cals[m].seeds if m in cals else None) for m in methods}
+    # technique_angles of each, with the techniques' joint angles in one batch (same values, one scipy
+    # call per Euler sequence instead of one per technique)
+    R = [segment_frames(joints, m, cals[m].offset if m in cals else None, model, continuous, axial,
+                        cals[m].seeds if m in cals else None) for m in methods]
+    angles = joint_angles(np.stack(R, axis=1), model) if R else []
+    return {m: angles[:, i] for i, m in enumerate(methods)}
 
 
 def frame_calibration(joints_static, kind: str, targets=None, methods=TECHNIQUES, model: dict | None = None,
