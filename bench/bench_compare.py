@@ -10,6 +10,10 @@ Times, as a user would run them (a fresh ``fusekin`` process each, imports inclu
   on 2 cores.
 * the baseline in the same run: ``fusekin simulate quick`` then ``fusekin validate --fusion select`` on
   it (what a user ran before compare, for one method), and the ratio.
+* ``--subjects N``: N subjects of the default cohort simulated, then ``fusekin compare`` on them with
+  ``--jobs N``; the time per subject and its projection to the 28 subjects of the full cohort (an upper
+  bound: the start-up and the ten figures, drawn once per run, are counted 28 / N times). With N = 2 and
+  2 jobs each worker scores one whole session, as in the full cohort.
 * ``--full``: the default cohort (``scenarios/default.toml``: 28 subjects, 1,428 trials) simulated with
   ``--jobs N``, then ``fusekin compare SESSIONS --jobs N`` on it. Bar: < 600 s on 2 cores with 2 jobs.
   Long: run it on an otherwise idle machine.
@@ -36,6 +40,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--full", action="store_true", help="also the full default cohort (long)")
+    ap.add_argument("--subjects", type=int, default=0, help="also N default subjects, projected to 28")
     args = ap.parse_args(argv)
     fk = [sys.executable, "-m", "fusekin.cli"]
     with tempfile.TemporaryDirectory() as tmp:
@@ -50,6 +55,13 @@ def main(argv=None) -> int:
               f"{'(report written)' if ok else '(NO REPORT)'}  bar < 120 s -> {'PASS' if ok and t_cmp < 120 else 'FAIL'}")
         print(f"  baseline: simulate {t_sim:.1f} s + validate --fusion select {t_val:.1f} s = {t_sim + t_val:.1f} s; "
               f"compare / baseline = {t_cmp / (t_sim + t_val):.2f}")
+        if args.subjects:
+            _timed(fk + ["simulate", "default", "-o", str(tmp / "some"), "--subjects", str(args.subjects),
+                         "--jobs", str(args.jobs), "--quiet"])
+            some = sorted(str(p) for p in (tmp / "some").iterdir())
+            t_s = _timed(fk + ["compare", *some, "-o", str(tmp / "some_report"), "--jobs", str(args.jobs), "--quiet"])
+            print(f"{len(some)} default subject(s), --jobs {args.jobs}: compare {t_s:.0f} s, {t_s / len(some):.1f} s "
+                  f"per subject; projected to 28 subjects: {28 * t_s / len(some):.0f} s (bar < 600 s)")
         if args.full:
             t_fs = _timed(fk + ["simulate", "default", "-o", str(tmp / "full"), "--jobs", str(args.jobs), "--quiet"])
             full = sorted(str(p) for p in (tmp / "full").iterdir())

@@ -135,17 +135,22 @@ def session_chunks(tasks, jobs: int) -> list[list[int]]:
     """The tasks' indices grouped by session, in order, as the batch's items: a worker scoring a whole
     session reads and aligns it once (a 50-trial session's alignment takes about as long as 20 of its
     trials, and every worker that scored one of its trials did it again). With fewer sessions than
-    ``jobs``, each session is split into ``ceil(jobs / sessions)`` parts so that every worker has work.
+    ``jobs`` some session must be shared anyway: each is then split into ``ceil(4 jobs / sessions)``
+    parts, so that the workers (each aligning a session once, :func:`fusekin.compare.trial.session_run`)
+    share its trials as they come free.
 
     >>> from fusekin.compare.trial import TrialTask
-    >>> ts = [TrialTask("S1", "a", ()), TrialTask("S1", "b", ()), TrialTask("S2", "c", ())]
-    >>> session_chunks(ts, 2), session_chunks(ts[:2], 2), session_chunks(ts[:2], 1)
-    ([[0, 1], [2]], [[0], [1]], [[0, 1]])
+    >>> ts = [TrialTask("S1", str(i), ()) for i in range(10)] + [TrialTask("S2", "c", ())]
+    >>> session_chunks(ts, 2), session_chunks(ts[:3], 1)
+    ([[0, 1, 2, 3, 4, 5, 6, 7, 8, 9], [10]], [[0, 1, 2]])
+    >>> session_chunks(ts[:10], 2)
+    [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]]
     """
     by: dict = {}
     for i, t in enumerate(tasks):
         by.setdefault(t.session, []).append(i)
-    parts = -(-max(int(jobs), 1) // max(len(by), 1))
+    jobs = max(int(jobs), 1)
+    parts = 1 if len(by) >= jobs else -(-4 * jobs // max(len(by), 1))
     out = []
     for idx in by.values():
         size = -(-len(idx) // min(parts, len(idx)))
