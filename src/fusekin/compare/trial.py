@@ -181,8 +181,8 @@ def score_trial(task: TrialTask) -> dict:
     Returns
     -------
     dict
-        ``session``, ``subject``, ``trial``, ``movement``, ``primary`` (joint, axis), ``methods`` (as
-        expanded), ``records`` (method -> rows [joint, technique, axis, r, rmse deg]), ``curves`` (method
+        Plain (:func:`jsonable`: lists and Python numbers, NaN as None). ``session``, ``subject``,
+        ``trial``, ``movement``, ``primary`` (joint, axis), ``methods`` (as expanded), ``records`` (method -> rows [joint, technique, axis, r, rmse deg]), ``curves`` (method
         -> technique -> (101, 3) primary-joint curves, deg), ``position`` (method -> ``se``/``n`` per
         joint), ``against`` (``truth`` | ``markers``), ``occlusion`` (25,), ``choice`` (select's sensor
         per joint), ``alignment`` (the session's alignment report), ``true_clocks`` (simulated sessions:
