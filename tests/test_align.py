@@ -249,3 +249,4 @@ def test_robust_register_nan_rows_and_scale():
     np.testing.assert_allclose(reg.transform.R, R0, atol=1e-9)
     assert np.isnan(reg.residuals[[4, 7]]).all()
     assert not reg.inliers[[2, 4, 7, 11]].any() and reg.inliers.sum() == 16
+
