@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -250,3 +252,28 @@ def test_robust_register_nan_rows_and_scale():
     assert np.isnan(reg.residuals[[4, 7]]).all()
     assert not reg.inliers[[2, 4, 7, 11]].any() and reg.inliers.sum() == 16
 
+
+
+def test_the_alignment_holds_no_trial_recording_alive():
+    """The marker equivalents the alignment keeps for select refer to the reference recording weakly:
+    once the caller drops a trial's recordings they are freed (``fuse --trial all`` holds one trial at
+    a time), and the kept equivalents are used only for the very recording they came from."""
+    import gc
+    import weakref
+    from pathlib import Path
+
+    from fusekin.io.session import read_session
+    from fusekin.pipeline import read_and_align
+
+    session = read_session(Path(__file__).resolve().parents[1] / "examples" / "session_S01")
+    data = {}
+    al = read_and_align(session, data)
+    tid = next(t for t in data if t in al._equivalents)
+    ref = data[tid][session.reference]
+    kept = al.equivalents(tid, ref, session.markerset)
+    assert kept is al._equivalents[tid][1]
+    np.testing.assert_array_equal(al.equivalents(tid, copy.copy(ref), session.markerset), kept)
+    gone = weakref.ref(ref)
+    del ref, data
+    gc.collect()
+    assert gone() is None

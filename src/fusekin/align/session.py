@@ -9,6 +9,7 @@ calibration (:func:`calibrate_offsets`); :func:`align_session` runs the stages i
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -45,7 +46,8 @@ class SessionAlignment:
     # the last few corrected recordings, (sensor, recording, result): every combination method of a
     # trial corrects the same recordings, and each correction builds every frame's segment frames
     _corrected: list = field(default_factory=list, repr=False, compare=False)
-    # trial id -> (reference recording, its marker equivalents (N, 25, 3)), as computed for the clocks
+    # trial id -> (a weak reference to the reference recording, its marker equivalents (N, 25, 3)), as
+    # computed for the clocks; weak, so that `fuse --trial all` still frees each trial's recordings
     _equivalents: dict = field(default_factory=dict, repr=False, compare=False)
 
     def equivalents(self, trial_id: str, ref: MarkerRecording, marker_set: str) -> np.ndarray:
@@ -53,7 +55,7 @@ class SessionAlignment:
         with the session's landmarks), (N, 25, 3) lab metres, read-only: those the alignment computed for
         the trial's clock when ``ref`` is the very recording it aligned, else computed now."""
         hit = self._equivalents.get(trial_id)
-        if hit is not None and hit[0] is ref:
+        if hit is not None and hit[0]() is ref:
             return hit[1]
         return equivalent_joints(ref, marker_set, self.landmarks)
 
@@ -157,7 +159,7 @@ def align_session(session: Session, recordings: dict, unreadable: dict | None = 
             targets[tr.id] = tgt
             if ref in recordings[tr.id]:                # kept for select and the position error
                 tgt[1].flags.writeable = False
-                al._equivalents[tr.id] = (recordings[tr.id][ref], tgt[1])
+                al._equivalents[tr.id] = (weakref.ref(recordings[tr.id][ref]), tgt[1])
             trial_clocks(al, tr.id, recordings[tr.id], tgt, kinects, target.anchor if ref is None else None,
                          lengths, sync, tol)
     if refine:
