@@ -35,7 +35,7 @@ from fusekin.fusion.systematic_online import OnlineSystematic, online_model
 from fusekin.fusion.loop import DONE
 from fusekin.fusion.passes import loop_constants, run_compiled
 from fusekin.fusion.smoother import Chunk
-from fusekin.fusion.ukf import (FusionParams, Frame, Measurement, Tick, load_params, make_model,
+from fusekin.fusion.ukf import (FusionParams, Measurement, Tick, frame_of, load_params, make_model,
                                prepare_measurements, step)
 from fusekin.geometry import RigidTransform
 from fusekin.io.common import LIMITS
@@ -146,10 +146,8 @@ class OnlineFuser:
         frame = prepare_measurements(joints[None], state[None], s, self.model)
         self.frames[s] += 1
         if self.state is None:
-            z_pad = np.zeros((25, 3, self.model.n + 1))
-            z_pad[..., -1] = frame[0][0]
-            self.state, _ = step(None, Measurement(float(t), s, joints, state,
-                                                   Frame(z_pad, *(a[0] for a in frame[1:]))), self.model)
+            self.state, _ = step(None, Measurement(float(t), s, joints, state, frame_of(frame, self.model, 0)),
+                                 self.model)
             if self.state is not None:
                 self.t0, self.k, self.updated = float(self.state.t), 0, True
             return []
@@ -185,10 +183,7 @@ class OnlineFuser:
                 state, _ = step(state, Tick(taus[i]), self.model)
                 pos[i], cov[i] = state.PX[:, :3, -1], state.PX[:, :3, :3]
             else:
-                z_pad = np.zeros((25, 3, self.model.n + 1))
-                z_pad[..., -1] = frames[0][0]
-                state, info = step(state, Measurement(meas[0], meas[1], meas[2], meas[3],
-                                                      Frame(z_pad, *(a[0] for a in frames[1:]))), self.model)
+                state, info = step(state, Measurement(*meas[:4], frame_of(frames, self.model, 0)), self.model)
                 acc[0] = info.accepted
             i += 1
         self.state = state

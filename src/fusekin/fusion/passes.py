@@ -18,7 +18,7 @@ import numpy as np
 from fusekin.fusion import loop as _loop
 from fusekin.fusion import smoother as _sm
 from fusekin.fusion.moments import node_index
-from fusekin.fusion.ukf import FilterModel, FilterState, Frame, Measurement, Tick, prepare_measurements, step
+from fusekin.fusion.ukf import FilterModel, FilterState, Measurement, Tick, frame_of, prepare_measurements, step
 
 _SEGMENT = 1024             # events whose frames are prepared and run at once
 
@@ -51,6 +51,7 @@ class _Segment(NamedTuple):
     fsrc: np.ndarray        # (F,) sensor of each frame
     frames: tuple           # prepare_measurements' z, R, R_hidden, usable, tracked, gate, each (F, ...)
     rows: np.ndarray        # (F,) each frame's row in its stream
+    pos: np.ndarray         # (F,) each frame's consumption position in its stream
 
 
 def loop_constants(model: FilterModel) -> tuple:
@@ -130,7 +131,7 @@ class Runner:
         tails = ((J, 3), (J, 3, 3), (J, 3, 3), (J,), (J,), (J,))
         kinds = (float, float, float, bool, bool, float)
         frames = tuple(_interleave(p, len(fe), tail, dt) for p, tail, dt in zip(parts, tails, kinds))
-        return _Segment(lo, hi, arg, fsrc, frames, rows)
+        return _Segment(lo, hi, arg, fsrc, frames, rows, ev.pos[fe])
 
     def _run_segment(self, seg: _Segment, state, record: bool):
         F, J = len(seg.fsrc), self.J
@@ -167,11 +168,8 @@ class Runner:
         self.python_events += 1
         if ev.kind[e] == 0:
             f, s = seg.arg[i], int(ev.src[e])
-            z, R, RH, usable, tracked, gate = (a[f] for a in seg.frames)
-            z_pad = np.zeros(z.shape + (self.model.n + 1,))
-            z_pad[..., self.model.n] = z
             st, row = self.streams[s], seg.rows[f]
-            meas = Measurement(ev.times[e], s, st.joints[row], st.state[row], Frame(z_pad, R, RH, usable, tracked, gate))
+            meas = Measurement(ev.times[e], s, st.joints[row], st.state[row], frame_of(seg.frames, self.model, f))
             state, info = step(state, meas, self.model)
             if record and state is not None:
                 acc[f], occ[f] = info.accepted, info.occluded
@@ -207,9 +205,7 @@ class Runner:
 
     def _count(self, seg: _Segment, acc, occ):
         """Reduce a segment's per-frame records into the per-stream counts."""
-        ev = self.ev
         usable = seg.frames[3]
-        fe = np.flatnonzero(ev.kind[seg.lo:seg.hi] == 0) + seg.lo
         for s, st in enumerate(self.streams):
             mine = seg.fsrc == s
             if not mine.any():
@@ -217,7 +213,7 @@ class Runner:
             a = acc[mine]
             self.counts[s] += [a.sum(axis=0), usable[mine].sum(axis=0), occ[mine].sum(axis=0),
                                (a & (st.state[seg.rows[mine]] == 1)).sum(axis=0)]
-            self.any_update[s][ev.pos[fe[mine]]] = a.any(axis=1)
+            self.any_update[s][seg.pos[mine]] = a.any(axis=1)
 
 
 def run_compiled(state: FilterState, consts: tuple, kind, src, arg, times, i: int, frames: tuple, record: bool,

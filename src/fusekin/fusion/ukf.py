@@ -223,7 +223,13 @@ def prepare_frames(joints, state, sensor: int, model: FilterModel) -> Frame:
         (:func:`fusekin.fusion.noise.lab_measurements`): a frame prepared alone or in a block gives the
         same bits.
     """
-    z, *rest = prepare_measurements(joints, state, sensor, model)
+    return frame_of(prepare_measurements(joints, state, sensor, model), model)
+
+
+def frame_of(measurements: tuple, model: FilterModel, row: int | None = None) -> Frame:
+    """The :class:`Frame` of :func:`prepare_measurements`' arrays (those of frame ``row`` of a block, or
+    all of them): the measurement ``z`` padded into ``z_pad``."""
+    z, *rest = measurements if row is None else (a[row] for a in measurements)
     z_pad = np.zeros(z.shape + (model.n + 1,))
     z_pad[..., model.n] = z
     return Frame(z_pad, *rest)
